@@ -59,10 +59,18 @@ class PrepareSettings:
     diaphragm_thickness_mm, diaphragm_max_gap_mm : derivation of an unlabelled
       diaphragm (:func:`respfit.meshing.diaphragm.derive_diaphragm`).
     tet_edge_mm : fTetWild's ideal edge length per organ, mm.
-    tet_epsilon : fTetWild's envelope, as a fraction of the bounding-box diagonal. The
-      prepared surface is embedded in the tetrahedra, so their boundary need not follow
-      it closely: 3e-3 (about 1 mm on a liver) gives a third of the nodes of fTetWild's
-      default 1e-3, and a ChainMail model three times faster.
+    tet_epsilon : fTetWild's envelope per organ (or one value for every organ), as a
+      fraction of the bounding-box diagonal. The prepared surface is embedded in the
+      tetrahedra, so their boundary need not follow it closely. The ChainMail model's
+      cost is proportional to its links, so these set the speed of a fit. Defaults
+      (measured on phantom case A, issue 4): liver 25 mm / 5e-3 (about 600 nodes) and
+      diaphragm 25 mm / 4e-3 (about 760 nodes; the thin dome needs the tighter
+      envelope: at 5e-3 surface vertices lie up to 7 mm outside its tetrahedra) give a
+      model 2.1 times faster than 15 mm / 3e-3 (about 1,360 + 1,170 nodes) with the
+      same fitted errors within the spread of seeds (basic-ga, 3,000 evaluations, two
+      seeds: mean 2.13 / 1.68 mm against 2.17 / 1.76 mm, diaphragm / liver); two
+      fTetWild runs at the same setting differ by as much (fTetWild is not
+      deterministic).
     tet_stop_energy : fTetWild stops optimising when the AMIPS energy falls below this
       (its default 10; 20 saves about 40% of the time at a similar minimum dihedral).
     """
@@ -75,8 +83,8 @@ class PrepareSettings:
     min_organ_volume_mm3: float = 1000.0
     diaphragm_thickness_mm: float = 5.0
     diaphragm_max_gap_mm: float = 15.0
-    tet_edge_mm: dict = field(default_factory=lambda: {"liver": 15.0, "diaphragm": 15.0})
-    tet_epsilon: float = 3e-3
+    tet_edge_mm: dict = field(default_factory=lambda: {"liver": 25.0, "diaphragm": 25.0})
+    tet_epsilon: dict | float = field(default_factory=lambda: {"liver": 5e-3, "diaphragm": 4e-3})
     tet_stop_energy: float = 10.0
 
     def validate(self) -> "PrepareSettings":
@@ -88,12 +96,28 @@ class PrepareSettings:
             raise InputError("anti-aliasing sigma and Taubin steps must not be negative")
         if self.diaphragm_thickness_mm <= 0:
             raise InputError(f"diaphragm thickness must be positive, got {self.diaphragm_thickness_mm} mm")
-        if not 1e-4 <= self.tet_epsilon <= 5e-2:
-            raise InputError(f"tetrahedron envelope epsilon must be 1e-4 to 5e-2, got {self.tet_epsilon}")
+        eps = self.tet_epsilon if isinstance(self.tet_epsilon, dict) else {"every organ": self.tet_epsilon}
+        for organ, value in eps.items():
+            if not 1e-4 <= float(value) <= 5e-2:
+                raise InputError(f"tetrahedron envelope epsilon for {organ} must be 1e-4 to 5e-2, got {value}")
         for organ, edge in self.tet_edge_mm.items():
             if not 0.5 <= float(edge) <= 50:
                 raise InputError(f"tetrahedron edge length for {organ} must be 0.5 to 50 mm, got {edge}")
         return self
+
+    def check_tetrahedral_organs(self, organs) -> None:
+        """Every organ to tetrahedralise has an edge length and an envelope."""
+        for organ in organs:
+            if organ not in self.tet_edge_mm:
+                raise InputError(f"tetrahedron edge length: no value for {organ} (given for {sorted(self.tet_edge_mm)})")
+            if isinstance(self.tet_epsilon, dict) and organ not in self.tet_epsilon:
+                raise InputError(f"tetrahedron envelope epsilon: no value for {organ} (given for {sorted(self.tet_epsilon)})")
+
+    def epsilon_for(self, organ: str) -> float:
+        """fTetWild's envelope for ``organ`` (fraction of its bounding-box diagonal)."""
+        if isinstance(self.tet_epsilon, dict):
+            return float(self.tet_epsilon[organ])
+        return float(self.tet_epsilon)
 
 
 def _resolve_organs(organs: Sequence[str], label_map: LabelMap) -> tuple[str, ...]:
@@ -304,6 +328,7 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
         raise OutputExistsError(f"output {str(output)!r} already exists; choose another -o or pass --force to replace it")
     label_map = load_label_map(labels)
     organs = _resolve_organs(organs, label_map)
+    settings.check_tetrahedral_organs(o for o in organs if o in TETRAHEDRAL_ORGANS)
     sources = scan_inputs(inputs)
     names = [s.name for s in sources]
     if reference is None:
@@ -382,7 +407,7 @@ def _run_jobs(pool, sources, label_map, organs, settings, staging, reference):
                     rel = result["organs"][organ]["file"]
                     log.info("tetrahedralising %s (fTetWild, edge %.1f mm)...", organ, settings.tet_edge_mm[organ])
                     tet_futures[pool.submit(_organ_tetrahedra, organ, str(staging), rel,
-                                            float(settings.tet_edge_mm[organ]), settings.tet_epsilon,
+                                            float(settings.tet_edge_mm[organ]), settings.epsilon_for(organ),
                                             settings.tet_stop_energy)] = organ
     tet_reports: dict = {}
     for future in cf.as_completed(tet_futures):

@@ -335,6 +335,21 @@ def test_bad_arguments(toy_pair, tmp_path):
         prepare([src], tmp_path / "b", settings=PrepareSettings(target_vertices=3))
     with pytest.raises(OutputExistsError):
         prepare([src], toy_pair)
+    with pytest.raises(InputError, match="envelope epsilon for diaphragm must be 1e-4 to 5e-2, got 0.5"):
+        prepare([src], tmp_path / "b", settings=PrepareSettings(tet_epsilon={"liver": 5e-3, "diaphragm": 0.5}))
+    with pytest.raises(InputError, match="envelope epsilon: no value for diaphragm"):
+        prepare([src], tmp_path / "b", settings=PrepareSettings(tet_epsilon={"liver": 5e-3}))
+    with pytest.raises(InputError, match="edge length: no value for liver"):
+        prepare([src], tmp_path / "b", settings=PrepareSettings(tet_edge_mm={"diaphragm": 20.0}))
+    assert not (tmp_path / "b").exists()
+
+
+def test_tetrahedra_settings_per_organ_or_one_for_all():
+    per_organ = PrepareSettings()
+    assert per_organ.epsilon_for("liver") == 5e-3 and per_organ.epsilon_for("diaphragm") == 4e-3
+    shared = PrepareSettings(tet_epsilon=3e-3).validate()
+    assert shared.epsilon_for("liver") == shared.epsilon_for("diaphragm") == 3e-3
+    shared.check_tetrahedral_organs(["liver", "diaphragm"])  # a single value covers every organ
 
 
 def test_border_touching_organ_is_a_warning(tmp_path):
