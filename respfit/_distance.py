@@ -253,19 +253,22 @@ def _brute(px, py, pz, tri, tmin, tmax):
     return best, bt
 
 
+#: How many queries ahead :func:`_nearest` touches the candidate list (measured: 2 to
+#: 16 are equally good, 15 to 18% faster than none on 6,000-point surfaces).
+_LOOK_AHEAD = 4
+
+
 @njit(cache=True, error_model="numpy")
-def _nearest(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, d2_out, t_out):
-    """Squared distance (mm^2) and nearest triangle of every point, into d2_out (n,)
-    and t_out (n,). Points outside the grid take the exact brute-force path."""
+def _leaves(points, lo, h, dims, node, leaf, centre):
+    """Pass 1 of :func:`_nearest`: each point's leaf list offset into ``leaf`` (n,)
+    (-1 outside the grid) and the leaf's centre into ``centre`` (n, 3)."""
     for i in range(points.shape[0]):
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         fx = (px - lo[0]) / h
         fy = (py - lo[1]) / h
         fz = (pz - lo[2]) / h
         if not (fx >= 0.0 and fy >= 0.0 and fz >= 0.0 and fx < dims[0] and fy < dims[1] and fz < dims[2]):
-            d2, bt = _brute(px, py, pz, tri, tmin, tmax)
-            d2_out[i] = d2
-            t_out[i] = bt
+            leaf[i] = -1
             continue
         ix = int(fx)
         iy = int(fy)
@@ -288,13 +291,46 @@ def _nearest(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, d2_ou
                 oz += s
                 b += 4
             v = node[v + b]
-        cx = ox + 0.5 * s
-        cy = oy + 0.5 * s
-        cz = oz + 0.5 * s
+        leaf[i] = -v - 1
+        centre[i, 0] = ox + 0.5 * s
+        centre[i, 1] = oy + 0.5 * s
+        centre[i, 2] = oz + 0.5 * s
+
+
+@njit(cache=True, error_model="numpy")
+def _nearest(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, d2_out, t_out):
+    """Squared distance (mm^2) and nearest triangle of every point, into d2_out (n,)
+    and t_out (n,). Points outside the grid take the exact brute-force path.
+
+    Two passes: every point's leaf first (the octree's nodes are small and stay in
+    cache), then the candidate scans, each reading the head of the candidate list and
+    first triangle of the query :data:`_LOOK_AHEAD` places on, so that their cache
+    misses (the lists are most of the structure's memory) overlap with this query's
+    work. The reads only warm the cache; the results are those of one pass.
+    Returns the sum of the words read ahead (kept so they are not optimised away)."""
+    n = points.shape[0]
+    leaf = np.empty(n, np.int64)
+    centre = np.empty((n, 3))
+    _leaves(points, lo, h, dims, node, leaf, centre)
+    touched = 0
+    for i in range(n):
+        ia = i + _LOOK_AHEAD
+        if ia < n and leaf[ia] >= 0 and stream[leaf[ia]] > 0:
+            ka = leaf[ia]
+            touched += stream[ka] + stream[ka + 1] + stream[ka + 2] + int(tri[stream[ka + 1], 0])
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        k = leaf[i]
+        if k < 0:
+            d2, bt = _brute(px, py, pz, tri, tmin, tmax)
+            d2_out[i] = d2
+            t_out[i] = bt
+            continue
+        cx = centre[i, 0]
+        cy = centre[i, 1]
+        cz = centre[i, 2]
         e = np.sqrt((px - cx) ** 2 + (py - cy) ** 2 + (pz - cz) ** 2)
         best = np.inf
         bt = -1
-        k = -v - 1
         slack_g = _G_ERR * e
         for j in range(stream[k]):
             w = k + 1 + 3 * j
@@ -317,6 +353,7 @@ def _nearest(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, d2_ou
             best = min(best, d2)
         d2_out[i] = best
         t_out[i] = bt
+    return touched
 
 
 @njit(cache=True, error_model="numpy")
