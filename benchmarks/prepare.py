@@ -123,7 +123,8 @@ def main(argv=None):
             for organ in ("liver", "diaphragm"):
                 t = time.perf_counter()
                 mesh = tetra.tetrahedralize(surfaces[organ], edge_length_mm=settings.tet_edge_mm[organ],
-                                            epsilon=settings.epsilon_for(organ), stop_energy=settings.tet_stop_energy)
+                                            epsilon=settings.epsilon_for(organ), stop_energy=settings.tet_stop_energy,
+                                            coarsen=settings.tet_coarsen.get(organ, False))
                 t_tet = time.perf_counter() - t
                 t = time.perf_counter()
                 tetra.embed(surfaces[organ].vertices, mesh)

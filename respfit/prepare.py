@@ -63,14 +63,18 @@ class PrepareSettings:
       fraction of the bounding-box diagonal. The prepared surface is embedded in the
       tetrahedra, so their boundary need not follow it closely. The ChainMail model's
       cost is proportional to its links, so these set the speed of a fit. Defaults
-      (measured on phantom case A, issue 4): liver 25 mm / 5e-3 (about 600 nodes) and
-      diaphragm 25 mm / 4e-3 (about 760 nodes; the thin dome needs the tighter
-      envelope: at 5e-3 surface vertices lie up to 7 mm outside its tetrahedra) give a
-      model 2.1 times faster than 15 mm / 3e-3 (about 1,360 + 1,170 nodes) with the
-      same fitted errors within the spread of seeds (basic-ga, 3,000 evaluations, two
-      seeds: mean 2.13 / 1.68 mm against 2.17 / 1.76 mm, diaphragm / liver); two
+      (measured on phantom case A, issue 4): liver 25 mm / 5e-3 and diaphragm 25 mm /
+      4e-3 (about 630 + 760 nodes without coarsening; the thin dome needs the tighter
+      envelope: at 5e-3 its surface vertices lie up to 7 mm outside its tetrahedra)
+      give a model 2.1 times faster than 15 mm / 3e-3 (about 1,360 + 1,170 nodes) with
+      the same fitted errors within the spread of seeds (basic-ga, 3,000 evaluations,
+      two seeds: mean 2.13 / 1.68 mm against 2.17 / 1.76 mm, diaphragm / liver); two
       fTetWild runs at the same setting differ by as much (fTetWild is not
-      deterministic).
+      deterministic: the same surface gives a few percent more or fewer nodes).
+    tet_coarsen : per organ, let fTetWild remove nodes as far as quality and envelope
+      allow. On for the liver (about 480 instead of 630 nodes, the model 13% faster,
+      fitted errors unchanged: basic-ga, three seeds); off for the diaphragm (there it
+      leaves surface vertices up to 8.5 mm outside the thin dome's tetrahedra).
     tet_stop_energy : fTetWild stops optimising when the AMIPS energy falls below this
       (its default 10; 20 saves about 40% of the time at a similar minimum dihedral).
     """
@@ -85,6 +89,7 @@ class PrepareSettings:
     diaphragm_max_gap_mm: float = 15.0
     tet_edge_mm: dict = field(default_factory=lambda: {"liver": 25.0, "diaphragm": 25.0})
     tet_epsilon: dict | float = field(default_factory=lambda: {"liver": 5e-3, "diaphragm": 4e-3})
+    tet_coarsen: dict = field(default_factory=lambda: {"liver": True, "diaphragm": False})
     tet_stop_energy: float = 10.0
 
     def validate(self) -> "PrepareSettings":
@@ -261,13 +266,14 @@ def _state_surfaces(source: StateSource, label_map: LabelMap, organs: tuple[str,
 
 
 def _organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, edge_mm: float, epsilon: float,
-                      stop_energy: float) -> dict:
+                      stop_energy: float, coarsen: bool) -> dict:
     """Worker: tetrahedra of one reference organ and the surface's embedding."""
     from .meshing import tetra
 
     t0 = time.perf_counter()
     surface = bundle.read_surface(Path(out_dir) / surface_rel)
-    mesh = tetra.tetrahedralize(surface, edge_length_mm=edge_mm, epsilon=epsilon, stop_energy=stop_energy)
+    mesh = tetra.tetrahedralize(surface, edge_length_mm=edge_mm, epsilon=epsilon, stop_energy=stop_energy,
+                                coarsen=coarsen)
     t_tet = time.perf_counter() - t0
     embedding, outside = tetra.embed(surface.vertices, mesh)
     bundle.write_tetmesh(Path(out_dir) / bundle.tetmesh_path(organ), mesh)
@@ -278,7 +284,7 @@ def _organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, edge_mm: float
         "nodes": int(len(mesh.nodes)), "tets": int(len(mesh.tets)), "links": int(len(mesh.edges)),
         "volume_mm3": float(mesh.signed_volumes.sum()), "surface_volume_mm3": surface.volume,
         "min_dihedral_deg": float(dihedral.min()), "p1_dihedral_deg": float(np.percentile(dihedral, 1)),
-        "edge_length_mm": edge_mm, "epsilon": epsilon, "surface_vertices_outside": int((outside > 0).sum()),
+        "edge_length_mm": edge_mm, "epsilon": epsilon, "coarsen": coarsen, "surface_vertices_outside": int((outside > 0).sum()),
         "surface_max_outside_mm": float(outside.max(initial=0.0)),
         "time_s": round(time.perf_counter() - t0, 3), "tetwild_time_s": round(t_tet, 3),
     }
@@ -408,7 +414,7 @@ def _run_jobs(pool, sources, label_map, organs, settings, staging, reference):
                     log.info("tetrahedralising %s (fTetWild, edge %.1f mm)...", organ, settings.tet_edge_mm[organ])
                     tet_futures[pool.submit(_organ_tetrahedra, organ, str(staging), rel,
                                             float(settings.tet_edge_mm[organ]), settings.epsilon_for(organ),
-                                            settings.tet_stop_energy)] = organ
+                                            settings.tet_stop_energy, bool(settings.tet_coarsen.get(organ, False)))] = organ
     tet_reports: dict = {}
     for future in cf.as_completed(tet_futures):
         organ = tet_futures[future]

@@ -38,12 +38,13 @@ def _private_cwd():
 
 
 def tetrahedralize(surface: Surface, *, edge_length_mm: float, epsilon: float = 1e-3,
-                   stop_energy: float = 10.0, threads: int = 1) -> TetMesh:
+                   stop_energy: float = 10.0, coarsen: bool = False, threads: int = 1) -> TetMesh:
     """Tetrahedral mesh of the interior of a closed ``surface`` (world mm).
 
     ``edge_length_mm`` is fTetWild's ideal edge length; ``epsilon`` its envelope, as
     a fraction of the bounding-box diagonal; ``stop_energy`` ends its optimisation
-    (AMIPS energy). Tetrahedra are returned positively
+    (AMIPS energy); ``coarsen`` lets it remove nodes as long as quality and envelope
+    allow (fewer nodes than the edge length alone gives). Tetrahedra are returned positively
     oriented (VTK ordering); unreferenced nodes are removed.
     """
     import pytetwild
@@ -51,7 +52,7 @@ def tetrahedralize(surface: Surface, *, edge_length_mm: float, epsilon: float = 
     with _private_cwd():
         nodes, tets = pytetwild.tetrahedralize(
             surface.vertices, surface.faces.astype(np.int32), edge_length_abs=float(edge_length_mm),
-            epsilon=float(epsilon), stop_energy=float(stop_energy), num_threads=int(threads), vtk_ordering=True, quiet=True)
+            epsilon=float(epsilon), stop_energy=float(stop_energy), coarsen=bool(coarsen), num_threads=int(threads), vtk_ordering=True, quiet=True)
     tets = np.asarray(tets, dtype=np.int64)
     if len(tets) == 0:
         raise MeshingError("fTetWild produced no tetrahedra (is the surface closed and not too thin?)")
