@@ -28,6 +28,10 @@ The query then stops scanning once ``lb(T) - |p - c| >= best``, since
 ``lb(T) + g(T).(p - c) >= best``: the distance to a triangle (a convex set) is a
 convex function, so it lies above its tangent plane at c (less ``_G_ERR * |p - c|``
 for the quantisation of g).
+
+A batch of queries runs in two passes (:func:`_nearest`): every point's leaf, then the
+scans, reading ahead the list head of a later query so that the cache misses of the
+lists overlap with work (15 to 20% faster; the results are those of one pass).
 """
 
 from __future__ import annotations

@@ -130,6 +130,18 @@ def test_tetrahedra_are_positive_and_embed_the_surface(toy_bundle):
         # fTetWild keeps its boundary within its envelope of the surface, not the reverse: on
         # thin parts a few vertices sit a few mm outside (their motion is extrapolated)
         assert info["min_dihedral_deg"] > 1.0 and info["surface_max_outside_mm"] < 5.0
+        assert info["coarsen"] is PrepareSettings().tet_coarsen[organ]  # recorded as applied
+
+
+def test_coarsening_removes_liver_nodes_and_keeps_the_volume(toy_bundle):
+    from respfit.meshing.tetra import tetrahedralize
+
+    surface = toy_bundle.surface(toy_bundle.reference, "liver")
+    plain = tetrahedralize(surface, edge_length_mm=25.0, epsilon=5e-3)
+    coarse = tetrahedralize(surface, edge_length_mm=25.0, epsilon=5e-3, coarsen=True)
+    assert len(coarse.nodes) < 0.9 * len(plain.nodes)
+    assert (coarse.signed_volumes > 0).all()
+    assert coarse.signed_volumes.sum() == pytest.approx(surface.volume, rel=0.03)
 
 
 def test_bundle_validation_catches_damage(toy_bundle, tmp_path):

@@ -242,9 +242,7 @@ class ParameterSpace:
         if bad.any():
             r, c = np.argwhere(bad)[0]
             raise InputError(f"parameter {NAMES[c]} is {rows[r, c]} (row {r}); parameters must be finite numbers")
-        valid_lo = np.array([q.valid[0] for q in PARAMETERS])
-        valid_hi = np.array([q.valid[1] for q in PARAMETERS])
-        for lo, hi, what in ((valid_lo, valid_hi, "valid interval"), (self.lower, self.upper, "search range")):
+        for lo, hi, what in ((_VALID_LO, _VALID_HI, "valid interval"), (self.lower, self.upper, "search range")):
             if what == "search range" and not within_ranges:
                 continue
             out = (rows < lo) | (rows > hi)
@@ -255,6 +253,11 @@ class ParameterSpace:
                 hint = "" if what == "valid interval" else "; widen the range (ranges file) if that is intended"
                 raise InputError(f"parameters outside the {what}: " + "; ".join(msgs) + hint)
         return p
+
+
+#: The physically valid interval of every parameter, (15,) each (checked per simulation).
+_VALID_LO = np.array([q.valid[0] for q in PARAMETERS])
+_VALID_HI = np.array([q.valid[1] for q in PARAMETERS])
 
 
 def _is_number(v) -> bool:

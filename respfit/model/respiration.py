@@ -142,6 +142,40 @@ def _attachment_target(rest, attached, att_vertices, att_bary, disp):
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _hard_membership(dia_rel, dia_nodes, rib_distance, unit_normal, has_plane, d, d_ribs, force,
+                     liver_distance, d_diaph):
+    """The hard sets in one pass (the source's rule; see :meth:`RespirationModel._membership`):
+    diaphragm weights (N_d,) and targets (N_d, 3), the counts of fixed, tendon and
+    tendon-but-fixed nodes, and the liver attachment weights (N_l,)."""
+    nd = dia_rel.shape[0]
+    weight = np.zeros(nd)
+    target = dia_nodes.copy()
+    n_fixed = 0
+    n_tendon = 0
+    n_conflict = 0
+    for j in range(nd):
+        fixed = rib_distance[j] < d_ribs
+        side = has_plane and (dia_rel[j, 0] * unit_normal[0] + dia_rel[j, 1] * unit_normal[1]
+                              + dia_rel[j, 2] * unit_normal[2] + d) > 0.0
+        if fixed:
+            n_fixed += 1
+            weight[j] = 1.0
+            if side:
+                n_conflict += 1
+        elif side:  # Decision: fixed wins
+            n_tendon += 1
+            weight[j] = 1.0
+            for c in range(3):
+                target[j, c] += force[c]
+    nl = liver_distance.shape[0]
+    w_a = np.zeros(nl)
+    for j in range(nl):
+        if liver_distance[j] < d_diaph:
+            w_a[j] = 1.0
+    return weight, target, n_fixed, n_tendon, n_conflict, w_a
+
+
 def _barycentric_on_triangles(points, a, b, c):
     """(n, 3) barycentric coordinates of points lying on triangles (a, b, c)."""
     v0, v1, v2 = b - a, c - a, points - a
@@ -251,41 +285,32 @@ class RespirationModel:
 
     def _membership(self, p):
         """Hard weights and targets of both organs' nodes for parameters ``p`` (15,)."""
-        smooth = self.settings.membership == "smooth"
-        ramp = self.settings.ramp_mm
         normal = p[[INDEX["plane_a"], INDEX["plane_b"], INDEX["plane_c"]]]
         norm = float(np.sqrt(normal @ normal))
         force = p[[INDEX["force_x"], INDEX["force_y"], INDEX["force_z"]]]
         d_ribs, d_diaph, d = p[INDEX["d_ribs"]], p[INDEX["d_diaph"]], p[INDEX["plane_d"]]
-        nd = len(self._dia_rel)
-        if norm < MIN_NORMAL:
-            s = np.full(nd, -np.inf)
-        else:
-            s = self._dia_rel @ (normal / norm) + d
-        if smooth:
-            w_t = np.clip(s / ramp, 0.0, 1.0)
-            w_f = np.clip((d_ribs - self.rib_distance) / ramp, 0.0, 1.0)
-            weight = 1.0 - (1.0 - w_f) * (1.0 - w_t)
-            scale = np.divide((1.0 - w_f) * w_t, weight, out=np.zeros(nd), where=weight > 0)
-            fixed, tendon_raw = w_f >= 1.0, w_t > 0.0
-            tendon = (w_t > 0.0) & (w_f < 1.0)
-        else:
-            fixed = self.rib_distance < d_ribs
-            tendon_raw = s > 0.0
-            tendon = tendon_raw & ~fixed  # Decision: fixed wins
-            weight = (fixed | tendon).astype(np.float64)
-            scale = tendon.astype(np.float64)
+        has_plane = norm >= MIN_NORMAL  # no plane: no tendon
         nodes = self.tetmeshes["diaphragm"].nodes
+        if self.settings.membership == "hard":
+            weight, target, n_fixed, n_tendon, n_conflict, w_a = _hard_membership(
+                self._dia_rel, nodes, self.rib_distance, normal / norm if has_plane else normal, has_plane,
+                float(d), float(d_ribs), force, self.diaphragm_distance, float(d_diaph))
+            counts = {"fixed": n_fixed, "tendon": n_tendon, "tendon_fixed_conflicts": n_conflict}
+            return weight, target, counts, w_a
+        ramp = self.settings.ramp_mm
+        nd = len(self._dia_rel)
+        s = self._dia_rel @ (normal / norm) + d if has_plane else np.full(nd, -np.inf)
+        w_t = np.clip(s / ramp, 0.0, 1.0)
+        w_f = np.clip((d_ribs - self.rib_distance) / ramp, 0.0, 1.0)
+        weight = 1.0 - (1.0 - w_f) * (1.0 - w_t)
+        scale = np.divide((1.0 - w_f) * w_t, weight, out=np.zeros(nd), where=weight > 0)
+        fixed, tendon_raw = w_f >= 1.0, w_t > 0.0
+        tendon = (w_t > 0.0) & (w_f < 1.0)
         target = nodes + scale[:, None] * force
         counts = {"fixed": int(np.count_nonzero(fixed)), "tendon": int(np.count_nonzero(tendon)),
-                  "tendon_fixed_conflicts": int(np.count_nonzero(tendon_raw & fixed))}
-        if smooth:
-            counts["soft"] = int(np.count_nonzero((weight > 0) & (weight < 1)))
-        dist = self.diaphragm_distance
-        if smooth:
-            w_a = np.clip((d_diaph - dist) / ramp, 0.0, 1.0)
-        else:
-            w_a = (dist < d_diaph).astype(np.float64)
+                  "tendon_fixed_conflicts": int(np.count_nonzero(tendon_raw & fixed)),
+                  "soft": int(np.count_nonzero((weight > 0) & (weight < 1)))}
+        w_a = np.clip((d_diaph - self.diaphragm_distance) / ramp, 0.0, 1.0)
         return weight, target, counts, w_a
 
     def run(self, params) -> Simulation:
