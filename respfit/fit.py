@@ -3,7 +3,8 @@
 :func:`fit` joins a bundle (:mod:`respfit.patient`), the fitting problem
 (:mod:`respfit.problem`: the respiration model and the metric) and an optimiser found
 by name (:mod:`respfit.optimizers`). Each run is seeded (run r of seed S uses seed
-S + r) and checkpointed after every generation; :func:`fit` with ``resume=True``
+S + r) and checkpointed after every generation (at most every
+:data:`CHECKPOINT_INTERVAL_S` seconds); :func:`fit` with ``resume=True``
 skips the runs already finished and continues an interrupted one from its last
 checkpoint, ending with exactly the result an uninterrupted run gives.
 
@@ -41,6 +42,10 @@ log = logging.getLogger("respfit.fit")
 #: Evaluations a run may use unless told otherwise (100 generations of 200).
 DEFAULT_BUDGET = 20_000
 RESULT_FORMAT = "respfit-fit/1"
+#: Checkpoints are written after a generation at most this often (seconds): every
+#: generation of a population optimiser (each takes longer), a few per second of the
+#: one-evaluation steps of nelder-mead and powell.
+CHECKPOINT_INTERVAL_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -285,7 +290,7 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
                     log.info("%s: finished before, kept", key.slug)
                     result["runs"].append(json.loads(done_file.read_text()))
                     continue
-                callbacks = [_Progress(key, runs, budget, report=progress), Checkpoint(ckpt_file)]
+                callbacks = [_Progress(key, runs, budget, report=progress), Checkpoint(ckpt_file, min_interval_s=CHECKPOINT_INTERVAL_S)]
                 t0 = time.perf_counter()
                 if resume and ckpt_file.is_file():
                     log.info("%s: resuming from %s", key.slug, ckpt_file)

@@ -295,6 +295,27 @@ def test_checkpoint_file_resumes_a_crashed_run_bit_identically(tmp_path):
                                        scalarization=AdaptiveWeightedSum(), name="other"))
 
 
+def test_checkpoint_interval_keeps_the_first_and_resumes_from_an_older_one(tmp_path):
+    obj = FunctionObjective(two_errors, [(-1, 1)] * 6, vectorized=True, n_objectives=2,
+                            scalarization=AdaptiveWeightedSum(), name="two-organs")
+    full = run(AdaptiveEA(population_size=80), obj, budget=3000, seed=9)
+    path = tmp_path / "run.ckpt"
+    writes = []
+    throttled = Checkpoint(path, min_interval_s=3600.0)
+
+    def counting(state, record):
+        before = path.stat().st_mtime_ns if path.exists() else None
+        throttled(state, record)
+        writes.append(path.stat().st_mtime_ns != before)
+
+    run(AdaptiveEA(population_size=80), obj, budget=3000, seed=9, callbacks=[counting, lambda s, r: r.generation == 8])
+    assert writes[0] and not any(writes[1:])  # only the first generation within the interval
+    state = load_checkpoint(path)
+    assert len(state.history) == 1
+    resumed = resume(path, obj)  # seven generations behind the stop: replays them
+    assert np.array_equal(resumed.x, full.x) and resumed.history == full.history
+
+
 def test_scipy_methods_resume_from_a_checkpoint_by_replay(tmp_path):
     rosen = lambda X: scipy.optimize.rosen(X.T)  # noqa: E731
     for name in ("nelder-mead", "powell"):

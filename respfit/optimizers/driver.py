@@ -246,17 +246,33 @@ class RunState:
 
 
 class Checkpoint:
-    """Callback: pickle the run state to ``path`` (atomically) every ``every`` generations."""
+    """Callback: pickle the run state to ``path`` (atomically) every ``every`` generations,
+    and no more often than every ``min_interval_s`` seconds (the first generation is
+    always written).
 
-    def __init__(self, path: str | os.PathLike, *, every: int = 1):
+    The state holds the whole history, so it grows with the run: writing it after each
+    of the thousands of one-evaluation steps of Nelder-Mead or Powell made the run
+    quadratic in its length (measured: 60% of a 2,000-evaluation Powell run). A resume
+    from an older checkpoint repeats at most ``min_interval_s`` of work and ends with
+    the same result, since the run is deterministic from any of its checkpoints.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, every: int = 1, min_interval_s: float = 0.0):
         self.path = os.fspath(path)
         self.every = max(1, int(every))
+        self.min_interval_s = max(0.0, float(min_interval_s))
+        self._last: float | None = None
 
     def __call__(self, state: RunState, record: GenerationRecord) -> None:
-        if record.generation % self.every == 0:
-            from .._io import atomic_write_bytes
+        if record.generation % self.every != 0:
+            return
+        now = time.monotonic()
+        if self._last is not None and now - self._last < self.min_interval_s:
+            return
+        from .._io import atomic_write_bytes
 
-            atomic_write_bytes(self.path, pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL))
+        atomic_write_bytes(self.path, pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL))
+        self._last = time.monotonic()
 
 
 class LogProgress:
