@@ -116,15 +116,15 @@ class Simulation:
 
 @numba.njit(cache=True, nogil=True)
 def _embed_numba(nodes, emb_nodes, emb_bary):
-    """(m, 3) points ``sum_k bary[:, k] * nodes[emb_nodes[:, k]]`` (k = 0..3)."""
+    """(m, 3) points ``sum_k bary[:, k] * nodes[emb_nodes[:, k]]`` (k = 0..3), summed
+    in that order."""
     m = emb_nodes.shape[0]
-    out = np.zeros((m, 3))
+    out = np.empty((m, 3))
     for v in range(m):
-        for k in range(emb_nodes.shape[1]):
-            w = emb_bary[v, k]
-            i = emb_nodes[v, k]
-            for c in range(3):
-                out[v, c] += w * nodes[i, c]
+        i0, i1, i2, i3 = emb_nodes[v, 0], emb_nodes[v, 1], emb_nodes[v, 2], emb_nodes[v, 3]
+        w0, w1, w2, w3 = emb_bary[v, 0], emb_bary[v, 1], emb_bary[v, 2], emb_bary[v, 3]
+        for c in range(3):
+            out[v, c] = ((0.0 + w0 * nodes[i0, c]) + w1 * nodes[i1, c]) + w2 * nodes[i2, c] + w3 * nodes[i3, c]
     return out
 
 
