@@ -167,7 +167,7 @@ def main(argv=None):
             rel = m.rms(s.vertices) / dense[name] - 1
             row += f" | {med:6.3f}/{mn:6.3f} {100 * rel:+7.3f}%"
         print(row)
-    print(f"queries per evaluation: " + ", ".join(
+    print("queries per evaluation: " + ", ".join(
         f"{r} {metrics[r][cases[0][0]].quadrature.n_samples}" for r in rules))
 
     if len(builds) > 1:

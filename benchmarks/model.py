@@ -18,10 +18,11 @@ Prints, on one core:
    (the constraints "as met");
 3. well-posedness: the largest vertex change when the relaxation sweeps are doubled,
    and against a 16-fold count (the relaxation's solution);
-4. ruggedness: each parameter scanned alone around a hand-chosen parameter set (the
-   "optimum" here: no fit is run), for the hard and the smooth membership settings:
-   the largest jump of the fitness (0.33 E_diaph + 0.67 E_liver against the exhale
-   state, mm) between neighbouring scan points, and the number of jumps > 0.1 mm.
+4. ruggedness: each parameter scanned alone around a fitted optimum (basic-ga on the
+   plain fitness 0.33 E_diaph + 0.67 E_liver against the exhale state, 3,000
+   evaluations, seed 0; fitted separately for the hard and the smooth membership
+   settings): the largest jump of the fitness (mm) between neighbouring scan points,
+   and the number of jumps > 0.1 mm.
 Peak memory (ru_maxrss) at the end. Machine load (other users) is printed too:
 timings on a shared machine are upper bounds.
 """
@@ -107,7 +108,6 @@ def _with_kernel(kernel, fn):
 def _stage_times(model, p, repeats):
     """Per organ: (n nodes, n links, active links, {stage: min ms}) of one ChainMail solve."""
     from respfit.model import chainmail as cm
-    from respfit.model import respiration
 
     captured = {}
 
@@ -181,7 +181,6 @@ def main() -> int:
     if args.quick:
         args.batch, args.repeats = min(args.batch, 30), min(args.repeats, 5)
 
-    from respfit.metrics import SurfaceMetric
     from respfit.model import chainmail as cm
     from respfit.model.parameters import DEFAULT_SPACE as S
     from respfit.model.parameters import NAMES
@@ -293,32 +292,45 @@ def main() -> int:
         print(f"   {name:<20} {worst:.2e} over {len(rows)} vectors (tolerance {cm.DOUBLING_TOLERANCE_MM})")
 
     # 4. ruggedness
-    print("\n4. ruggedness: each parameter alone, 21 points over +-5% of its range around the hand-chosen set")
+    budget = 1000 if args.quick else 3000
+    print(f"\n4. ruggedness: each parameter alone, 21 points over +-5% of its range around a fitted optimum "
+          f"(basic-ga, {budget} evaluations, seed 0, per membership setting)")
     if "exhale" not in patient.states:
         print("   (skipped: the bundle has no exhale state)")
     else:
-        metrics = {o: SurfaceMetric(model.surfaces[o].faces, patient.surface("exhale", o)) for o in model.organs}
-        smooth = RespirationModel.from_patient(patient, membership="smooth")
+        from respfit.optimizers import get_optimizer, run
+        from respfit.problem import RespirationProblem
 
-        def fitness(m, row):
-            s = m.simulate(row)
-            return 0.33 * metrics["diaphragm"].rms(s["diaphragm"]) + 0.67 * metrics["liver"].rms(s["liver"])
+        optima, problems = {}, {}
+        for membership in ("hard", "smooth"):
+            problem = RespirationProblem(patient, "exhale", model_settings={"membership": membership})
+            t = time.perf_counter()
+            optima[membership] = run(get_optimizer("basic-ga", population_size=100), problem, budget=budget, seed=0).x
+            problems[membership] = problem
+            e = problem.errors(optima[membership])
+            print(f"   {membership:>6}: fitted in {time.perf_counter() - t:.1f} s, E_RMS diaphragm {e[0]:.2f} mm, "
+                  f"liver {e[1]:.2f} mm, fitness {0.33 * e[0] + 0.67 * e[1]:.2f} mm")
+        ident = problems["hard"].identity_errors()
+        print(f"   reference (no motion) fitness {0.33 * ident[0] + 0.67 * ident[1]:.2f} mm")
 
-        print(f"   fitness at the hand-chosen set: hard {fitness(model, p):.2f} mm, smooth {fitness(smooth, p):.2f} mm; "
-              f"reference (no motion) {0.33 * metrics['diaphragm'].rms(model.surfaces['diaphragm'].vertices) + 0.67 * metrics['liver'].rms(model.surfaces['liver'].vertices):.2f} mm")
+        def fitness(membership, row):
+            e = problems[membership].errors(row)
+            return 0.33 * e[0] + 0.67 * e[1]
+
         names = NAMES if not args.quick else ("plane_d", "d_ribs", "force_z", "d_diaph")
         print(f"   {'parameter':<22} {'hard max jump':>14} {'#>0.1':>6} {'smooth max jump':>16} {'#>0.1':>6}")
         for name in names:
             i = NAMES.index(name)
             span = S.upper[i] - S.lower[i]
-            values = np.clip(p[i] + np.linspace(-0.05, 0.05, 21) * span, S.lower[i], S.upper[i])
             out = []
-            for m in (model, smooth):
+            for membership in ("hard", "smooth"):
+                best = optima[membership]
+                values = np.clip(best[i] + np.linspace(-0.05, 0.05, 21) * span, S.lower[i], S.upper[i])
                 f = []
                 for v in values:
-                    row = p.copy()
+                    row = best.copy()
                     row[i] = v
-                    f.append(fitness(m, row))
+                    f.append(fitness(membership, row))
                 jumps = np.abs(np.diff(f))
                 out.append((jumps.max(), int((jumps > 0.1).sum())))
             print(f"   {name:<22} {out[0][0]:>14.3f} {out[0][1]:>6} {out[1][0]:>16.3f} {out[1][1]:>6}")

@@ -86,7 +86,7 @@ def main(argv=None):
                 F = p.evaluate(X)
             ref = F if ref is None else ref
             rows.append((w, secs, 200 / secs, np.array_equal(F, ref), peak.gib))
-        print(f"\nbatch of 200 candidates:")
+        print("\nbatch of 200 candidates:")
         print(f"{'workers':>7} {'s':>7} {'evals/s':>8} {'speed-up':>9} {'identical':>9} {'peak GiB':>9}")
         for w, secs, rate, same, gib in rows:
             print(f"{w:>7} {secs:7.2f} {rate:8.0f} {rate / rows[0][2]:9.2f} {str(same):>9} {gib:9.2f}")

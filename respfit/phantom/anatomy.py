@@ -368,7 +368,7 @@ def organ_boxes(anat: Anatomy) -> dict[str, Box]:
     """Inhale bounding box of each evaluator, local mm, with a 1 mm margin."""
     t = anat.thickness
     apex_z = max(float(dome_apex(anat, "right")[2]), float(dome_apex(anat, "left")[2]))
-    zb_lo, zb_hi = -abs(anat.rim_tilt), abs(anat.rim_tilt)
+    zb_lo = -abs(anat.rim_tilt)  # lowest point of the tilted rim
     wall = ((-anat.ax * anat.liver_rho_max - 1, anat.ax * anat.liver_rho_max + 1),
             (-anat.ay * anat.liver_rho_max - 1, anat.ay * anat.liver_rho_max + 1),
             (-1e9, apex_z + 1))
