@@ -46,6 +46,25 @@ _LIBRARIES = ("numpy", "scipy", "scikit-image", "SimpleITK", "pymeshlab", "fast-
               "trimesh", "pytetwild", "meshio")
 
 
+#: Tetrahedra settings by name (``respfit prepare --tetrahedra NAME``). "fast", the
+#: default: a model of about 1 ms per simulation on phantom A (about 480 + 740 nodes); on
+#: a rough real segmentation (the TotalSegmentator example, 3 mm voxels) a few percent of
+#: the liver's surface vertices lie 2 to 9 mm outside its tetrahedra (their motion is
+#: extrapolated from the nearest one). "fine": about 2.6 ms per simulation (1,360 + 1,170
+#: nodes on phantom A), the liver's surface within 1.1 mm of its tetrahedra for 99% of
+#: its vertices on the same real example.
+TETRAHEDRA_PRESETS = {
+    "fast": {"tet_edge_mm": {"liver": 25.0, "diaphragm": 25.0}, "tet_epsilon": {"liver": 5e-3, "diaphragm": 4e-3},
+             "tet_coarsen": {"liver": True, "diaphragm": False}},
+    "fine": {"tet_edge_mm": {"liver": 15.0, "diaphragm": 15.0}, "tet_epsilon": {"liver": 3e-3, "diaphragm": 3e-3},
+             "tet_coarsen": {"liver": False, "diaphragm": False}},
+}
+
+
+def _preset(key: str) -> dict:
+    return dict(TETRAHEDRA_PRESETS["fast"][key])
+
+
 @dataclass(frozen=True)
 class PrepareSettings:
     """Every setting of ``prepare``, recorded in the manifest.
@@ -87,9 +106,9 @@ class PrepareSettings:
     min_organ_volume_mm3: float = 1000.0
     diaphragm_thickness_mm: float = 5.0
     diaphragm_max_gap_mm: float = 15.0
-    tet_edge_mm: dict = field(default_factory=lambda: {"liver": 25.0, "diaphragm": 25.0})
-    tet_epsilon: dict | float = field(default_factory=lambda: {"liver": 5e-3, "diaphragm": 4e-3})
-    tet_coarsen: dict = field(default_factory=lambda: {"liver": True, "diaphragm": False})
+    tet_edge_mm: dict = field(default_factory=lambda: _preset("tet_edge_mm"))
+    tet_epsilon: dict | float = field(default_factory=lambda: _preset("tet_epsilon"))
+    tet_coarsen: dict = field(default_factory=lambda: _preset("tet_coarsen"))
     tet_stop_energy: float = 10.0
 
     def validate(self) -> "PrepareSettings":
@@ -109,6 +128,13 @@ class PrepareSettings:
             if not 0.5 <= float(edge) <= 50:
                 raise InputError(f"tetrahedron edge length for {organ} must be 0.5 to 50 mm, got {edge}")
         return self
+
+    @classmethod
+    def with_tetrahedra(cls, preset: str, **settings) -> "PrepareSettings":
+        """Settings with the tetrahedra of a named preset (:data:`TETRAHEDRA_PRESETS`)."""
+        if preset not in TETRAHEDRA_PRESETS:
+            raise InputError(f"--tetrahedra: got {preset!r}, expected one of {', '.join(TETRAHEDRA_PRESETS)}")
+        return cls(**{k: dict(v) for k, v in TETRAHEDRA_PRESETS[preset].items()}, **settings)
 
     def check_tetrahedral_organs(self, organs) -> None:
         """Every organ to tetrahedralise has an edge length and an envelope."""
@@ -286,6 +312,7 @@ def _organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, edge_mm: float
         "min_dihedral_deg": float(dihedral.min()), "p1_dihedral_deg": float(np.percentile(dihedral, 1)),
         "edge_length_mm": edge_mm, "epsilon": epsilon, "coarsen": coarsen, "surface_vertices_outside": int((outside > 0).sum()),
         "surface_max_outside_mm": float(outside.max(initial=0.0)),
+        "surface_p99_outside_mm": float(np.percentile(outside, 99)) if len(outside) else 0.0,
         "time_s": round(time.perf_counter() - t0, 3), "tetwild_time_s": round(t_tet, 3),
     }
 

@@ -133,6 +133,20 @@ def test_tetrahedra_are_positive_and_embed_the_surface(toy_bundle):
         assert info["coarsen"] is PrepareSettings().tet_coarsen[organ]  # recorded as applied
 
 
+def test_tetrahedra_preset_from_the_command_line(toy_pair, tmp_path, capsys):
+    out = tmp_path / "fine"
+    code = main(["prepare", str(toy_pair / "inhale.nii.gz"), "--organs", "liver", "--tetrahedra", "fine",
+                 "-o", str(out), "--workers", "1"])
+    assert code == 0
+    info = respfit.load_patient(out).manifest["tetrahedra"]["liver"]
+    assert (info["edge_length_mm"], info["epsilon"], info["coarsen"]) == (15.0, 3e-3, False)
+    assert 0.0 <= info["surface_p99_outside_mm"] <= info["surface_max_outside_mm"]
+    printed = capsys.readouterr().out
+    assert "tetrahedra liver" in printed and "surface vertices outside them: 99% within" in printed
+    with pytest.raises(InputError, match="--tetrahedra: got 'coarse', expected one of fast, fine"):
+        PrepareSettings.with_tetrahedra("coarse")
+
+
 def test_coarsening_removes_liver_nodes_and_keeps_the_volume(toy_bundle):
     from respfit.meshing.tetra import tetrahedralize
 

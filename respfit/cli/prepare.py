@@ -32,6 +32,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="reference (inhale) state name (default: the first input)")
     p.add_argument("--diaphragm-thickness", type=float, default=5.0, metavar="MM",
                    help="thickness of a derived diaphragm, when the labels have none (default 5 mm)")
+    p.add_argument("--tetrahedra", choices=("fast", "fine"), default="fast",
+                   help="tetrahedra for the ChainMail model: 'fast' (default; about 1 ms per simulation, a few "
+                        "surface vertices of a rough segmentation up to several mm outside them) or 'fine' (about "
+                        "2.6 ms, the surface within about 1 mm of them)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="worker processes (default: up to 2; 1 runs everything in this process)")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
@@ -44,8 +48,9 @@ def run(args) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
-    settings = PrepareSettings(target_vertices=args.target_vertices, rib_target_vertices=args.rib_target_vertices,
-                               diaphragm_thickness_mm=args.diaphragm_thickness)
+    settings = PrepareSettings.with_tetrahedra(args.tetrahedra, target_vertices=args.target_vertices,
+                                               rib_target_vertices=args.rib_target_vertices,
+                                               diaphragm_thickness_mm=args.diaphragm_thickness)
     patient = prepare(args.labels, args.output, labels=args.label_map, organs=args.organs.split(","),
                       reference=args.reference, force=args.force, workers=args.workers, settings=settings)
     print(f"bundle: {patient.path}  states: {', '.join(patient.states)} (reference {patient.reference})")
@@ -56,6 +61,10 @@ def run(args) -> int:
                   f"  closed={info['closed']} manifold={info['manifold']} genus={info['genus']}"
                   f"  {info['raw_distance']['rms_mm']:.2f} mm RMS from marching cubes")
     for organ, info in patient.manifest["tetrahedra"].items():
+        outside = ""
+        if "surface_p99_outside_mm" in info:
+            outside = (f"; surface vertices outside them: 99% within {info['surface_p99_outside_mm']:.1f} mm,"
+                       f" at most {info['surface_max_outside_mm']:.1f} mm")
         print(f"  tetrahedra {organ:<10} {info['nodes']} nodes, {info['tets']} tetrahedra,"
-              f" min dihedral {info['min_dihedral_deg']:.1f} deg")
+              f" min dihedral {info['min_dihedral_deg']:.1f} deg{outside}")
     return 0
