@@ -100,26 +100,29 @@ def test_interrupted_fit_resumes_to_the_uninterrupted_result(adaptive_result, to
 
 
 @pytest.mark.slow
-def test_killed_process_resumes_to_the_same_result(adaptive_result, toy_bundle, tmp_path):
-    """A real SIGKILL in the middle of a fit, then --resume."""
-    _, full = adaptive_result
+def test_killed_process_resumes_to_the_same_result(toy_bundle, tmp_path):
+    """A real SIGKILL in the middle of a fit, then --resume. The budget is large enough
+    (about 125 generations, several seconds) that the kill lands mid-run."""
+    budget = 2000
+    full = fit(toy_bundle.path, optimizer="adaptive-ea", budget=budget, seed=3, settings=SMALL,
+               output=tmp_path / "full.json")
     out = tmp_path / "killed.json"
-    args = [sys.executable, "-m", "respfit", "fit", str(toy_bundle.path), "--budget", str(BUDGET), "--seed", "3",
+    args = [sys.executable, "-m", "respfit", "fit", str(toy_bundle.path), "--budget", str(budget), "--seed", "3",
             "--set", "population_size=16", "--workers", "1", "-o", str(out)]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpt = checkpoint_dir(out) / "exhale-run00.pkl"
     deadline = time.time() + 120
     while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    time.sleep(0.3)
+        time.sleep(0.02)
+    time.sleep(0.5)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    if out.exists():
-        pytest.skip("the fit finished before it could be killed (machine too fast for this budget)")
+    assert not out.exists(), "the fit finished before it was killed: raise the budget of this test"
     done = subprocess.run(args + ["--resume"], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     resumed = json.loads(out.read_text())
     assert resumed["runs"][0]["best_vector"] == full["runs"][0]["best_vector"]
+    assert resumed["runs"][0]["history"] == full["runs"][0]["history"]
 
 
 def test_fairness_weights_and_csv(adaptive_result, toy_bundle, tmp_path, capsys):
