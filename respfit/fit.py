@@ -290,7 +290,8 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
                     log.info("%s: finished before, kept", key.slug)
                     result["runs"].append(json.loads(done_file.read_text()))
                     continue
-                callbacks = [_Progress(key, runs, budget, report=progress), Checkpoint(ckpt_file, min_interval_s=CHECKPOINT_INTERVAL_S)]
+                callbacks = [_Progress(key, runs, budget, report=progress),
+                             Checkpoint(ckpt_file, min_interval_s=CHECKPOINT_INTERVAL_S)]
                 t0 = time.perf_counter()
                 if resume and ckpt_file.is_file():
                     log.info("%s: resuming from %s", key.slug, ckpt_file)

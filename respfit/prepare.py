@@ -140,9 +140,11 @@ class PrepareSettings:
         """Every organ to tetrahedralise has an edge length and an envelope."""
         for organ in organs:
             if organ not in self.tet_edge_mm:
-                raise InputError(f"tetrahedron edge length: no value for {organ} (given for {sorted(self.tet_edge_mm)})")
+                raise InputError(f"tetrahedron edge length: no value for {organ} "
+                                 f"(given for {sorted(self.tet_edge_mm)})")
             if isinstance(self.tet_epsilon, dict) and organ not in self.tet_epsilon:
-                raise InputError(f"tetrahedron envelope epsilon: no value for {organ} (given for {sorted(self.tet_epsilon)})")
+                raise InputError(f"tetrahedron envelope epsilon: no value for {organ} "
+                                 f"(given for {sorted(self.tet_epsilon)})")
 
     def epsilon_for(self, organ: str) -> float:
         """fTetWild's envelope for ``organ`` (fraction of its bounding-box diagonal)."""
@@ -310,7 +312,8 @@ def _organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, edge_mm: float
         "nodes": int(len(mesh.nodes)), "tets": int(len(mesh.tets)), "links": int(len(mesh.edges)),
         "volume_mm3": float(mesh.signed_volumes.sum()), "surface_volume_mm3": surface.volume,
         "min_dihedral_deg": float(dihedral.min()), "p1_dihedral_deg": float(np.percentile(dihedral, 1)),
-        "edge_length_mm": edge_mm, "epsilon": epsilon, "coarsen": coarsen, "surface_vertices_outside": int((outside > 0).sum()),
+        "edge_length_mm": edge_mm, "epsilon": epsilon, "coarsen": coarsen,
+        "surface_vertices_outside": int((outside > 0).sum()),
         "surface_max_outside_mm": float(outside.max(initial=0.0)),
         "surface_p99_outside_mm": float(np.percentile(outside, 99)) if len(outside) else 0.0,
         "time_s": round(time.perf_counter() - t0, 3), "tetwild_time_s": round(t_tet, 3),
@@ -441,7 +444,8 @@ def _run_jobs(pool, sources, label_map, organs, settings, staging, reference):
                     log.info("tetrahedralising %s (fTetWild, edge %.1f mm)...", organ, settings.tet_edge_mm[organ])
                     tet_futures[pool.submit(_organ_tetrahedra, organ, str(staging), rel,
                                             float(settings.tet_edge_mm[organ]), settings.epsilon_for(organ),
-                                            settings.tet_stop_energy, bool(settings.tet_coarsen.get(organ, False)))] = organ
+                                            settings.tet_stop_energy,
+                                            bool(settings.tet_coarsen.get(organ, False)))] = organ
     tet_reports: dict = {}
     for future in cf.as_completed(tet_futures):
         organ = tet_futures[future]
