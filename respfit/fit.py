@@ -141,7 +141,11 @@ def _settings_digest(header: dict) -> str:
 
 class _Progress:
     """Per-generation progress line: state, run, generation, evaluations, best errors,
-    sigma range, elapsed and remaining time."""
+    sigma range, elapsed and remaining time.
+
+    The remaining time is the budget's, at the rate measured since the first
+    generation (which also pays the one-off start: worker processes, compiled kernels
+    loading), so a run that stops on stagnation ends sooner."""
 
     def __init__(self, key: RunKey, runs_total: int, budget: int, every_seconds: float = 2.0,
                  report: Callable[[str], None] | None = None):
@@ -149,23 +153,32 @@ class _Progress:
         self.start = time.perf_counter()
         self.every = every_seconds
         self.last = -1e9
+        self.first: tuple[float, int] | None = None  # (time, evaluations) after the first generation
         self.report = report or log.info
+
+    def _remaining(self, now: float, evaluations: int) -> float:
+        left = max(self.budget - evaluations, 0)
+        if self.first is not None and evaluations > self.first[1] and now > self.first[0]:
+            return left * (now - self.first[0]) / (evaluations - self.first[1])
+        return left * (now - self.start) / evaluations if evaluations > 0 else float("nan")
 
     def __call__(self, state, record) -> None:
         now = time.perf_counter()
+        remaining = self._remaining(now, record.evaluations)
+        if self.first is None:
+            self.first = (now, record.evaluations)
         done = record.evaluations >= self.budget or state.stop_reason is not None
         if now - self.last < self.every and not done:
             return
         self.last = now
         elapsed = now - self.start
-        fraction = record.evaluations / self.budget
-        remaining = elapsed * (1 - fraction) / fraction if fraction > 0 else float("nan")
         sig = (record.info or {}).get("sigma")
         sigma = f", sigma {sig['min']:.3g}-{sig['max']:.3g}" if sig else ""
         e_d, e_l = record.best_objectives
+        left = "0 s left" if done else f"at most ~{remaining:.0f} s left"
         self.report(f"{self.key.state} run {self.key.run + 1}/{self.runs_total} gen {record.generation}: "
                     f"{record.evaluations}/{self.budget} evaluations, best E_RMS diaphragm {e_d:.3f} mm, "
-                    f"liver {e_l:.3f} mm{sigma}; {elapsed:.0f} s elapsed, ~{remaining:.0f} s left")
+                    f"liver {e_l:.3f} mm{sigma}; {elapsed:.0f} s elapsed, {left}")
 
 
 def _package_version(optimizer_cls) -> str | None:
