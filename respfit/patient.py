@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from functools import cached_property
 from pathlib import Path
 
@@ -68,6 +69,17 @@ def write_surface(path: str | os.PathLike, surface: Surface, *, point_data: dict
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     meshio.write_points_cells(str(path), surface.vertices, [("triangle", surface.faces.astype(np.int32))],
                               point_data=point_data or {}, binary=True, file_format="ply")
+    _drop_ply_timestamp(Path(path))
+
+
+def _drop_ply_timestamp(path: Path) -> None:
+    """meshio writes the time into the PLY header's comment; drop it, so that the same
+    surface gives the same file (and the same sha256 in the manifest)."""
+    data = path.read_bytes()
+    end = data.find(b"end_header\n")
+    header = re.sub(rb"(comment Created by meshio v[^,\n]*), [^\n]*\n", rb"\1\n", data[:end], count=1)
+    if len(header) != end:
+        path.write_bytes(header + data[end:])
 
 
 def read_surface(path: str | os.PathLike) -> Surface:

@@ -42,27 +42,34 @@ log = logging.getLogger("respfit.prepare")
 
 #: Organs that get tetrahedra (ribs are only the fixed boundary: METHOD.md section 2).
 TETRAHEDRAL_ORGANS = ("liver", "diaphragm")
-_LIBRARIES = ("numpy", "scipy", "scikit-image", "SimpleITK", "pymeshlab", "fast-simplification",
+_LIBRARIES = ("numpy", "scipy", "scikit-image", "SimpleITK", "pymeshlab", "fast-simplification", "gmsh",
               "trimesh", "pytetwild", "meshio")
 
 
-#: Tetrahedra settings by name (``respfit prepare --tetrahedra NAME``). "fast", the
-#: default: a model of about 1 ms per simulation on phantom A (about 480 + 740 nodes); on
-#: a rough real segmentation (the TotalSegmentator example, 3 mm voxels) a few percent of
-#: the liver's surface vertices lie 2 to 9 mm outside its tetrahedra (their motion is
-#: extrapolated from the nearest one). "fine": about 2.6 ms per simulation (1,360 + 1,170
-#: nodes on phantom A), the liver's surface within 1.1 mm of its tetrahedra for 99% of
-#: its vertices on the same real example.
+#: Tetrahedra settings by name (``respfit prepare --tetrahedra NAME``).
+#:
+#: - "fast", the default: gmsh fills each organ's surface decimated to 500 vertices,
+#:   interior elements up to 25 mm (about 560 + 580 nodes on phantom A; a model of about
+#:   1 ms per simulation). Deterministic. On the rough TotalSegmentator example (3 mm
+#:   voxels) 99% of the liver's surface vertices lie within 1.3 mm of its tetrahedra.
+#: - "fine": the same at 1,000 boundary vertices and 15 mm.
+#: - "ftetwild": fTetWild, 25 mm, the liver coarsened (about 480 + 740 nodes); not
+#:   deterministic (wildmeshing/fTetWild#72), and on the same real example 99% within
+#:   3.4 mm only. Also the fallback when gmsh cannot mesh a decimated surface.
 TETRAHEDRA_PRESETS = {
-    "fast": {"tet_edge_mm": {"liver": 25.0, "diaphragm": 25.0}, "tet_epsilon": {"liver": 5e-3, "diaphragm": 4e-3},
-             "tet_coarsen": {"liver": True, "diaphragm": False}},
-    "fine": {"tet_edge_mm": {"liver": 15.0, "diaphragm": 15.0}, "tet_epsilon": {"liver": 3e-3, "diaphragm": 3e-3},
-             "tet_coarsen": {"liver": False, "diaphragm": False}},
+    "fast": {"tet_mesher": "gmsh", "tet_edge_mm": {"liver": 25.0, "diaphragm": 25.0},
+             "tet_boundary_vertices": {"liver": 500, "diaphragm": 500}},
+    "fine": {"tet_mesher": "gmsh", "tet_edge_mm": {"liver": 15.0, "diaphragm": 15.0},
+             "tet_boundary_vertices": {"liver": 1000, "diaphragm": 1000}},
+    "ftetwild": {"tet_mesher": "ftetwild", "tet_edge_mm": {"liver": 25.0, "diaphragm": 25.0},
+                 "tet_epsilon": {"liver": 5e-3, "diaphragm": 4e-3}, "tet_coarsen": {"liver": True, "diaphragm": False}},
 }
+#: The mesher names of ``PrepareSettings.tet_mesher``.
+TET_MESHERS = ("gmsh", "ftetwild")
 
 
-def _preset(key: str) -> dict:
-    return dict(TETRAHEDRA_PRESETS["fast"][key])
+def _preset(key: str, name: str = "fast") -> dict:
+    return dict(TETRAHEDRA_PRESETS[name][key])
 
 
 @dataclass(frozen=True)
@@ -106,9 +113,11 @@ class PrepareSettings:
     min_organ_volume_mm3: float = 1000.0
     diaphragm_thickness_mm: float = 5.0
     diaphragm_max_gap_mm: float = 15.0
+    tet_mesher: str = "gmsh"
     tet_edge_mm: dict = field(default_factory=lambda: _preset("tet_edge_mm"))
-    tet_epsilon: dict | float = field(default_factory=lambda: _preset("tet_epsilon"))
-    tet_coarsen: dict = field(default_factory=lambda: _preset("tet_coarsen"))
+    tet_boundary_vertices: dict = field(default_factory=lambda: _preset("tet_boundary_vertices"))
+    tet_epsilon: dict | float = field(default_factory=lambda: _preset("tet_epsilon", "ftetwild"))
+    tet_coarsen: dict = field(default_factory=lambda: _preset("tet_coarsen", "ftetwild"))
     tet_stop_energy: float = 10.0
 
     def validate(self) -> "PrepareSettings":
@@ -124,6 +133,11 @@ class PrepareSettings:
         for organ, value in eps.items():
             if not 1e-4 <= float(value) <= 5e-2:
                 raise InputError(f"tetrahedron envelope epsilon for {organ} must be 1e-4 to 5e-2, got {value}")
+        if self.tet_mesher not in TET_MESHERS:
+            raise InputError(f"tetrahedra mesher: got {self.tet_mesher!r}, expected one of {', '.join(TET_MESHERS)}")
+        for organ, count in self.tet_boundary_vertices.items():
+            if not 50 <= int(count) <= 20_000:
+                raise InputError(f"tetrahedra boundary vertices for {organ} must be 50 to 20000, got {count}")
         for organ, edge in self.tet_edge_mm.items():
             if not 0.5 <= float(edge) <= 50:
                 raise InputError(f"tetrahedron edge length for {organ} must be 0.5 to 50 mm, got {edge}")
@@ -134,7 +148,8 @@ class PrepareSettings:
         """Settings with the tetrahedra of a named preset (:data:`TETRAHEDRA_PRESETS`)."""
         if preset not in TETRAHEDRA_PRESETS:
             raise InputError(f"--tetrahedra: got {preset!r}, expected one of {', '.join(TETRAHEDRA_PRESETS)}")
-        return cls(**{k: dict(v) for k, v in TETRAHEDRA_PRESETS[preset].items()}, **settings)
+        return cls(**{k: (dict(v) if isinstance(v, dict) else v) for k, v in TETRAHEDRA_PRESETS[preset].items()},
+                   **settings)
 
     def check_tetrahedral_organs(self, organs) -> None:
         """Every organ to tetrahedralise has an edge length and an envelope."""
@@ -142,6 +157,9 @@ class PrepareSettings:
             if organ not in self.tet_edge_mm:
                 raise InputError(f"tetrahedron edge length: no value for {organ} "
                                  f"(given for {sorted(self.tet_edge_mm)})")
+            if self.tet_mesher == "gmsh" and organ not in self.tet_boundary_vertices:
+                raise InputError(f"tetrahedra boundary vertices: no value for {organ} "
+                                 f"(given for {sorted(self.tet_boundary_vertices)})")
             if isinstance(self.tet_epsilon, dict) and organ not in self.tet_epsilon:
                 raise InputError(f"tetrahedron envelope epsilon: no value for {organ} "
                                  f"(given for {sorted(self.tet_epsilon)})")
@@ -293,15 +311,27 @@ def _state_surfaces(source: StateSource, label_map: LabelMap, organs: tuple[str,
     return {"state": source.name, "organs": reports, "time_s": round(time.perf_counter() - start, 3)}
 
 
-def _organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, edge_mm: float, epsilon: float,
-                      stop_energy: float, coarsen: bool) -> dict:
-    """Worker: tetrahedra of one reference organ and the surface's embedding."""
+def _organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, mesher: str, edge_mm: float,
+                      boundary_vertices: int, epsilon: float, stop_energy: float, coarsen: bool) -> dict:
+    """Worker: tetrahedra of one reference organ and the surface's embedding. With
+    ``mesher="gmsh"``, fTetWild (``epsilon``, ``stop_energy``, ``coarsen``) is the
+    fallback when gmsh cannot mesh the decimated surface; the report says which ran."""
     from .meshing import tetra
+    from .meshing.surface import MeshingError
 
     t0 = time.perf_counter()
     surface = bundle.read_surface(Path(out_dir) / surface_rel)
-    mesh = tetra.tetrahedralize(surface, edge_length_mm=edge_mm, epsilon=epsilon, stop_energy=stop_energy,
-                                coarsen=coarsen)
+    used, note = mesher, None
+    mesh = None
+    if mesher == "gmsh":
+        try:
+            mesh = tetra.tetrahedralize_coarse(surface, edge_length_mm=edge_mm, boundary_vertices=boundary_vertices)
+        except MeshingError as exc:
+            used, note = "ftetwild", f"gmsh failed ({exc}); fTetWild used instead, which is not deterministic"
+            log.warning("%s: %s", organ, note)
+    if mesh is None:
+        mesh = tetra.tetrahedralize(surface, edge_length_mm=edge_mm, epsilon=epsilon, stop_energy=stop_energy,
+                                    coarsen=coarsen)
     t_tet = time.perf_counter() - t0
     embedding, outside = tetra.embed(surface.vertices, mesh)
     bundle.write_tetmesh(Path(out_dir) / bundle.tetmesh_path(organ), mesh)
@@ -312,11 +342,12 @@ def _organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, edge_mm: float
         "nodes": int(len(mesh.nodes)), "tets": int(len(mesh.tets)), "links": int(len(mesh.edges)),
         "volume_mm3": float(mesh.signed_volumes.sum()), "surface_volume_mm3": surface.volume,
         "min_dihedral_deg": float(dihedral.min()), "p1_dihedral_deg": float(np.percentile(dihedral, 1)),
-        "edge_length_mm": edge_mm, "epsilon": epsilon, "coarsen": coarsen,
+        "mesher": used, "mesher_note": note, "edge_length_mm": edge_mm,
+        **({"boundary_vertices": boundary_vertices} if used == "gmsh" else {"epsilon": epsilon, "coarsen": coarsen}),
         "surface_vertices_outside": int((outside > 0).sum()),
         "surface_max_outside_mm": float(outside.max(initial=0.0)),
         "surface_p99_outside_mm": float(np.percentile(outside, 99)) if len(outside) else 0.0,
-        "time_s": round(time.perf_counter() - t0, 3), "tetwild_time_s": round(t_tet, 3),
+        "time_s": round(time.perf_counter() - t0, 3), "mesher_time_s": round(t_tet, 3),
     }
 
 
@@ -441,10 +472,11 @@ def _run_jobs(pool, sources, label_map, organs, settings, staging, reference):
             if result["state"] == reference:
                 for organ in tet_organs:
                     rel = result["organs"][organ]["file"]
-                    log.info("tetrahedralising %s (fTetWild, edge %.1f mm)...", organ, settings.tet_edge_mm[organ])
-                    tet_futures[pool.submit(_organ_tetrahedra, organ, str(staging), rel,
-                                            float(settings.tet_edge_mm[organ]), settings.epsilon_for(organ),
-                                            settings.tet_stop_energy,
+                    log.info("tetrahedralising %s (%s, edge %.1f mm)...", organ, settings.tet_mesher, settings.tet_edge_mm[organ])
+                    tet_futures[pool.submit(_organ_tetrahedra, organ, str(staging), rel, settings.tet_mesher,
+                                            float(settings.tet_edge_mm[organ]),
+                                            int(settings.tet_boundary_vertices.get(organ, 0)),
+                                            settings.epsilon_for(organ), settings.tet_stop_energy,
                                             bool(settings.tet_coarsen.get(organ, False)))] = organ
     tet_reports: dict = {}
     for future in cf.as_completed(tet_futures):

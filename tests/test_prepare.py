@@ -127,10 +127,36 @@ def test_tetrahedra_are_positive_and_embed_the_surface(toy_bundle):
         np.testing.assert_allclose(emb.bary.sum(axis=1), 1.0, atol=1e-12)
         assert emb.bary.min() > -0.5  # vertices lie in, or just outside, their tetrahedron
         info = p.manifest["tetrahedra"][organ]
-        # fTetWild keeps its boundary within its envelope of the surface, not the reverse: on
-        # thin parts a few vertices sit a few mm outside (their motion is extrapolated)
-        assert info["min_dihedral_deg"] > 1.0 and info["surface_max_outside_mm"] < 5.0
-        assert info["coarsen"] is PrepareSettings().tet_coarsen[organ]  # recorded as applied
+        # the tetrahedra fill the surface decimated to 500 vertices: 99% of the prepared
+        # surface lies within a couple of mm of them; at a thin rim (the toy diaphragm's) a
+        # few vertices sit several mm outside (their motion is extrapolated)
+        assert info["min_dihedral_deg"] > 1.0
+        assert info["surface_p99_outside_mm"] < 2.0 and info["surface_max_outside_mm"] < 10.0
+        assert info["mesher"] == "gmsh" and info["mesher_note"] is None  # recorded as applied
+        assert info["boundary_vertices"] == PrepareSettings().tet_boundary_vertices[organ]
+
+
+def test_preparing_twice_gives_the_same_bundle_bit_for_bit(toy_pair, toy_bundle, tmp_path):
+    from respfit.prepare import PrepareSettings as Settings
+
+    again = prepare([toy_pair / "inhale.nii.gz", toy_pair / "exhale.nii.gz"], tmp_path / "again", workers=1,
+                    settings=Settings(tet_edge_mm={"liver": 15.0, "diaphragm": 8.0}))
+    assert again.manifest["files"] == toy_bundle.manifest["files"]  # sha256 of every surface, mesh and embedding
+    assert any(name.startswith("tetra/") for name in again.manifest["files"])
+
+
+def test_gmsh_failure_falls_back_to_ftetwild_and_says_so(toy_pair, tmp_path, monkeypatch):
+    from respfit.meshing import tetra
+    from respfit.meshing.surface import MeshingError
+
+    def refuse(surface, **_):
+        raise MeshingError("gmsh could not fill the 500-vertex coarse surface: test")
+
+    monkeypatch.setattr(tetra, "tetrahedralize_coarse", refuse)
+    p = prepare([toy_pair / "inhale.nii.gz"], tmp_path / "b", organs=["liver"], workers=1, settings=FAST_TETS)
+    info = p.manifest["tetrahedra"]["liver"]
+    assert info["mesher"] == "ftetwild" and "gmsh failed" in info["mesher_note"] and "not deterministic" in info["mesher_note"]
+    assert (p.tetmesh("liver").signed_volumes > 0).all()
 
 
 def test_tetrahedra_preset_from_the_command_line(toy_pair, tmp_path, capsys):
@@ -139,11 +165,11 @@ def test_tetrahedra_preset_from_the_command_line(toy_pair, tmp_path, capsys):
                  "-o", str(out), "--workers", "1"])
     assert code == 0
     info = respfit.load_patient(out).manifest["tetrahedra"]["liver"]
-    assert (info["edge_length_mm"], info["epsilon"], info["coarsen"]) == (15.0, 3e-3, False)
+    assert (info["mesher"], info["edge_length_mm"], info["boundary_vertices"]) == ("gmsh", 15.0, 1000)
     assert 0.0 <= info["surface_p99_outside_mm"] <= info["surface_max_outside_mm"]
     printed = capsys.readouterr().out
     assert "tetrahedra liver" in printed and "surface vertices outside them: 99% within" in printed
-    with pytest.raises(InputError, match="--tetrahedra: got 'coarse', expected one of fast, fine"):
+    with pytest.raises(InputError, match="--tetrahedra: got 'coarse', expected one of fast, fine, ftetwild"):
         PrepareSettings.with_tetrahedra("coarse")
 
 
@@ -371,6 +397,10 @@ def test_bad_arguments(toy_pair, tmp_path):
 
 
 def test_tetrahedra_settings_per_organ_or_one_for_all():
+    with pytest.raises(InputError, match="tetrahedra mesher: got 'tetgen', expected one of gmsh, ftetwild"):
+        PrepareSettings(tet_mesher="tetgen").validate()
+    with pytest.raises(InputError, match="boundary vertices for liver must be 50 to 20000, got 10"):
+        PrepareSettings(tet_boundary_vertices={"liver": 10, "diaphragm": 500}).validate()
     per_organ = PrepareSettings()
     assert per_organ.epsilon_for("liver") == 5e-3 and per_organ.epsilon_for("diaphragm") == 4e-3
     shared = PrepareSettings(tet_epsilon=3e-3).validate()

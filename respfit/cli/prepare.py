@@ -32,10 +32,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="reference (inhale) state name (default: the first input)")
     p.add_argument("--diaphragm-thickness", type=float, default=5.0, metavar="MM",
                    help="thickness of a derived diaphragm, when the labels have none (default 5 mm)")
-    p.add_argument("--tetrahedra", choices=("fast", "fine"), default="fast",
-                   help="tetrahedra for the ChainMail model: 'fast' (default; about 1 ms per simulation, a few "
-                        "surface vertices of a rough segmentation up to several mm outside them) or 'fine' (about "
-                        "2.6 ms, the surface within about 1 mm of them)")
+    p.add_argument("--tetrahedra", choices=("fast", "fine", "ftetwild"), default="fast",
+                   help="tetrahedra for the ChainMail model: 'fast' (default; gmsh on the surface decimated to 500 "
+                        "vertices, 25 mm inside: about 1 ms per simulation, deterministic), 'fine' (1,000 vertices, "
+                        "15 mm), or 'ftetwild' (fTetWild, 25 mm; not deterministic)")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="worker processes (default: up to 2; 1 runs everything in this process)")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")

@@ -1,13 +1,19 @@
-"""Tetrahedral meshes of organ interiors (pytetwild / fTetWild) and the embedding of
-the prepared surface in them.
+"""Tetrahedral meshes of organ interiors and the embedding of the prepared surface in them.
 
-fTetWild re-meshes the boundary: the tetrahedral mesh's boundary lies within an
+Two meshers. :func:`tetrahedralize_coarse` (gmsh): the prepared surface is decimated
+to a coarse closed surface (about ``boundary_vertices``; fast-simplification), whose
+interior gmsh fills with tetrahedra (Delaunay, then gmsh's and Netgen's optimisers);
+deterministic, a tenth of a second per organ. :func:`tetrahedralize` (fTetWild)
+re-meshes the boundary: the tetrahedral mesh's boundary lies within an
 envelope (``epsilon`` times the bounding-box diagonal) of the input surface but does
 not keep its vertices. So the prepared surface is *embedded*: each of its vertices
 is given the tetrahedron that holds it and barycentric coordinates there
 (:func:`embed`), and the model moves the surface with the tetrahedra.
 
-fTetWild also varies from run to run, even on one thread, and writes
+Either way the prepared surface is embedded, not the boundary of the tetrahedra.
+
+fTetWild also varies from run to run, even on one thread (wildmeshing/fTetWild#72),
+and writes
 ``__tracked_surface.stl`` into the working directory; :func:`tetrahedralize` runs
 it in a private temporary directory. The bundle is the fixed artefact every later
 step reads.
@@ -57,17 +63,69 @@ def tetrahedralize(surface: Surface, *, edge_length_mm: float, epsilon: float = 
     tets = np.asarray(tets, dtype=np.int64)
     if len(tets) == 0:
         raise MeshingError("fTetWild produced no tetrahedra (is the surface closed and not too thin?)")
+    return _positive(nodes, tets)
+
+
+def _positive(nodes: np.ndarray, tets: np.ndarray) -> TetMesh:
+    """Drop unreferenced nodes and orient every tetrahedron positively."""
+    tets = np.asarray(tets, dtype=np.int64)
     used = np.unique(tets)
     remap = np.full(len(nodes), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     mesh = TetMesh(np.asarray(nodes, dtype=np.float64)[used], remap[tets])
-    vol = mesh.signed_volumes
-    if (vol < 0).any():  # orient any inverted tetrahedron positively
+    flip = mesh.signed_volumes < 0
+    if flip.any():
         t = mesh.tets.copy()
-        flip = vol < 0
         t[flip] = t[flip][:, [1, 0, 2, 3]]
         mesh = TetMesh(mesh.nodes, t)
     return mesh
+
+
+def tetrahedralize_coarse(surface: Surface, *, edge_length_mm: float, boundary_vertices: int) -> TetMesh:
+    """Tetrahedra filling ``surface`` (closed, world mm) decimated to about
+    ``boundary_vertices`` vertices, interior elements up to ``edge_length_mm``: gmsh's
+    Delaunay mesher on one thread, then its own and Netgen's optimisation.
+    Deterministic (same surface, same mesh, bit for bit). Raises :class:`MeshingError`
+    if gmsh cannot mesh the coarse surface (for example if decimation made it
+    self-intersect)."""
+    import gmsh
+
+    from .surface import decimate
+
+    coarse = decimate(surface, int(boundary_vertices))
+    v, f = coarse.vertices, coarse.faces
+    if gmsh.isInitialized():
+        gmsh.finalize()
+    gmsh.initialize(readConfigFiles=False, interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.option.setNumber("General.NumThreads", 1)
+        gmsh.model.add("organ")
+        s = gmsh.model.addDiscreteEntity(2)
+        gmsh.model.mesh.addNodes(2, s, np.arange(1, len(v) + 1).tolist(), v.ravel().tolist())
+        gmsh.model.mesh.addElementsByType(s, 2, [], (f + 1).ravel().tolist())
+        gmsh.model.geo.addVolume([gmsh.model.geo.addSurfaceLoop([s])])
+        gmsh.model.geo.synchronize()
+        gmsh.option.setNumber("Mesh.MeshSizeMax", float(edge_length_mm))
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+        gmsh.option.setNumber("Mesh.Optimize", 1)
+        gmsh.option.setNumber("Mesh.OptimizeNetgen", 1)
+        try:
+            gmsh.model.mesh.generate(3)
+        except Exception as exc:  # gmsh raises a bare Exception with its log line
+            raise MeshingError(f"gmsh could not fill the {len(v)}-vertex coarse surface: {exc}") from None
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        types, _, elements = gmsh.model.mesh.getElements(3)
+    finally:
+        gmsh.finalize()
+    if 4 not in list(types):  # 4: linear tetrahedron
+        raise MeshingError(f"gmsh produced no tetrahedra for the {len(v)}-vertex coarse surface")
+    tags = np.asarray(tags, dtype=np.int64)
+    index = np.empty(int(tags.max()) + 1, dtype=np.int64)
+    index[tags] = np.arange(len(tags))
+    tets = index[np.asarray(elements[list(types).index(4)], dtype=np.int64)].reshape(-1, 4)
+    return _positive(np.asarray(coords, dtype=np.float64).reshape(-1, 3), tets)
 
 
 def min_dihedral_angles(mesh: TetMesh) -> np.ndarray:
