@@ -119,18 +119,29 @@ def main(argv=None):
             for stage, organ, sec, ratio, note in rows:
                 print(f"{stage:<46} {organ:<10} {sec * 1e3:9.1f}  {'' if ratio is None else f'{ratio:.1f} {note}'}")
             print(f"{'total, one state':<46} {'':<10} {total * 1e3:9.1f}")
-            print("\nfTetWild (one run each, one thread):")
+            print("\nTetrahedra (one run each, one thread): gmsh on the decimated surface (the default) "
+                  "against fTetWild (the 'ftetwild' preset)")
             for organ in ("liver", "diaphragm"):
-                t = time.perf_counter()
-                mesh = tetra.tetrahedralize(surfaces[organ], edge_length_mm=settings.tet_edge_mm[organ],
-                                            epsilon=settings.epsilon_for(organ), stop_energy=settings.tet_stop_energy,
-                                            coarsen=settings.tet_coarsen.get(organ, False))
-                t_tet = time.perf_counter() - t
-                t = time.perf_counter()
-                tetra.embed(surfaces[organ].vertices, mesh)
-                t_emb = time.perf_counter() - t
-                print(f"  {organ:<10} edge {settings.tet_edge_mm[organ]:.0f} mm: {t_tet:6.1f} s, {len(mesh.nodes)} nodes, "
-                      f"{len(mesh.tets)} tetrahedra; embedding {t_emb * 1e3:.0f} ms")
+                edge = settings.tet_edge_mm[organ]
+                runs = {
+                    "gmsh": lambda: tetra.tetrahedralize_coarse(
+                        surfaces[organ], edge_length_mm=edge, boundary_vertices=settings.tet_boundary_vertices[organ]),
+                    "fTetWild": lambda: tetra.tetrahedralize(
+                        surfaces[organ], edge_length_mm=edge, epsilon=settings.epsilon_for(organ),
+                        stop_energy=settings.tet_stop_energy, coarsen=settings.tet_coarsen.get(organ, False)),
+                }
+                times = {}
+                for name, make in runs.items():
+                    t = time.perf_counter()
+                    mesh = make()
+                    times[name] = time.perf_counter() - t
+                    t = time.perf_counter()
+                    _, outside = tetra.embed(surfaces[organ].vertices, mesh)
+                    t_emb = time.perf_counter() - t
+                    print(f"  {organ:<10} {name:<9} edge {edge:.0f} mm: {times[name]:6.2f} s, {len(mesh.nodes)} nodes, "
+                          f"{len(mesh.tets)} tetrahedra, surface outside p99 {np.percentile(outside, 99):.2f} mm; "
+                          f"embedding {t_emb * 1e3:.0f} ms")
+                print(f"  {organ:<10} gmsh is {times['fTetWild'] / times['gmsh']:.0f} x faster")
         if not args.skip_full:
             t = time.perf_counter()
             with PeakMemory() as peak:

@@ -84,23 +84,25 @@ class PrepareSettings:
     min_organ_volume_mm3 : a liver or diaphragm mask smaller than this is an error.
     diaphragm_thickness_mm, diaphragm_max_gap_mm : derivation of an unlabelled
       diaphragm (:func:`respfit.meshing.diaphragm.derive_diaphragm`).
-    tet_edge_mm : fTetWild's ideal edge length per organ, mm.
-    tet_epsilon : fTetWild's envelope per organ (or one value for every organ), as a
-      fraction of the bounding-box diagonal. The prepared surface is embedded in the
-      tetrahedra, so their boundary need not follow it closely. The ChainMail model's
-      cost is proportional to its links, so these set the speed of a fit. Defaults
-      (measured on phantom case A, issue 4): liver 25 mm / 5e-3 and diaphragm 25 mm /
-      4e-3 (about 630 + 760 nodes without coarsening; the thin dome needs the tighter
-      envelope: at 5e-3 its surface vertices lie up to 7 mm outside its tetrahedra)
-      give a model 2.1 times faster than 15 mm / 3e-3 (about 1,360 + 1,170 nodes) with
-      the same fitted errors within the spread of seeds (basic-ga, 3,000 evaluations,
-      two seeds: mean 2.13 / 1.68 mm against 2.17 / 1.76 mm, diaphragm / liver); two
-      fTetWild runs at the same setting differ by as much (fTetWild is not
-      deterministic: the same surface gives a few percent more or fewer nodes).
-    tet_coarsen : per organ, let fTetWild remove nodes as far as quality and envelope
-      allow. On for the liver (about 480 instead of 630 nodes, the model 13% faster,
-      fitted errors unchanged: basic-ga, three seeds); off for the diaphragm (there it
-      leaves surface vertices up to 8.5 mm outside the thin dome's tetrahedra).
+    tet_mesher : "gmsh" (default; deterministic) or "ftetwild" (see
+      :data:`TETRAHEDRA_PRESETS`). The prepared surface is embedded in the tetrahedra,
+      so their boundary need not follow it exactly; the ChainMail model's cost is
+      proportional to its links, so these settings set the speed of a fit.
+    tet_edge_mm : largest interior edge (gmsh) or ideal edge length (fTetWild) per
+      organ, mm.
+    tet_boundary_vertices : gmsh only: the surface is decimated to about this many
+      vertices per organ before it is filled (500: about 560 + 580 nodes on phantom A,
+      1 ms per simulation, fitted errors as with fTetWild's meshes within the spread
+      of seeds; 99% of the surface within 0.6 mm (liver) and 2 mm (the thin diaphragm)
+      of the tetrahedra).
+    tet_epsilon : fTetWild only: its envelope per organ (or one value for every
+      organ), as a fraction of the bounding-box diagonal (liver 5e-3, diaphragm 4e-3:
+      the thin dome at 5e-3 leaves surface vertices up to 7 mm outside its
+      tetrahedra). fTetWild is not deterministic: two runs give a few percent more or
+      fewer nodes, and change the model about as much as these settings do.
+    tet_coarsen : fTetWild only: per organ, let it remove nodes as far as quality and
+      envelope allow (on for the liver: about 480 instead of 630 nodes; off for the
+      diaphragm, where it leaves surface vertices up to 8.5 mm outside).
     tet_stop_energy : fTetWild stops optimising when the AMIPS energy falls below this
       (its default 10; 20 saves about 40% of the time at a similar minimum dihedral).
     """

@@ -95,9 +95,9 @@ first sweep each stage evaluates only the links that were violated then or that 
 a node that has moved since (an exact work list: the other links join nodes still
 where they started, so they add nothing); measured, it makes the relaxation 1.2 to 2.9
 times faster and the spreading up to 1.9 times. Liver + diaphragm of phantom case A at
-the default preparation (25 mm tetrahedra, liver coarsened: about 480 + 740 nodes,
-2,300 + 3,450 links): about 1.0 ms per simulation on one core (1,000 per second over
-200 uniform random vectors); at 15 mm and a 3e-3 envelope (1,335 + 1,173 nodes,
+the default preparation (gmsh, 25 mm: 558 + 576 nodes, 2,617 + 2,860 links): about
+0.95 ms per simulation on one core (1,055 per second over 200 uniform random vectors);
+with fTetWild at 15 mm and a 3e-3 envelope (1,335 + 1,173 nodes,
 7,294 + 5,659 links) about 2.6 ms; at 20 mm edges and the older 1e-3 envelope (3,018 +
 2,090 nodes) about 5.5 to 6 ms. The time is proportional to the number of links
 (benchmarks/model.py prints it per stage).

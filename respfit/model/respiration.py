@@ -42,8 +42,8 @@ Both ChainMail solves follow METHOD.md's **Decision (well-posedness)** as implem
 :mod:`respfit.model.chainmail`: placement in breadth-first order from the hard nodes, a
 fixed 10 spreading sweeps, a fixed 16 relaxation sweeps (doubling them changes no node
 by more than 0.01 mm); the diagnostics report the residual. Cost per simulation on one
-core, phantom case A: about 1.0 ms with the default preparation (25 mm tetrahedra,
-about 480 + 740 nodes), about 2.6 ms with 15 mm tetrahedra at a 3e-3 envelope (1,335 +
+core, phantom case A: about 0.95 ms with the default preparation (gmsh, 25 mm: 558 +
+576 nodes), about 2.6 ms with fTetWild's 15 mm tetrahedra at a 3e-3 envelope (1,335 +
 1,173 nodes), about 5.5 to 6 ms with 20 mm tetrahedra at the older 1e-3 envelope (3,018
 + 2,090 nodes); the membership sets, the embedding and attachment gathers are numba loops
 (tens of microseconds), the rest is the two solves.
