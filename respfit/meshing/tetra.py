@@ -87,20 +87,22 @@ def tetrahedralize_coarse(surface: Surface, *, edge_length_mm: float, boundary_v
     Delaunay mesher on one thread, then its own and Netgen's optimisation.
     Deterministic (same surface, same mesh, bit for bit). Raises :class:`MeshingError`
     if gmsh cannot mesh the coarse surface (for example if decimation made it
-    self-intersect)."""
+    self-intersect). Inside a caller's own gmsh session it meshes in a model of its
+    own, removed afterwards, and leaves the session running (the mesh options it sets
+    stay set)."""
     import gmsh
 
     from .surface import decimate
 
     coarse = decimate(surface, int(boundary_vertices))
     v, f = coarse.vertices, coarse.faces
-    if gmsh.isInitialized():
-        gmsh.finalize()
-    gmsh.initialize(readConfigFiles=False, interruptible=False)
+    owns = not gmsh.isInitialized()  # a caller's own gmsh session is left running
+    if owns:
+        gmsh.initialize(readConfigFiles=False, interruptible=False)
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.option.setNumber("General.NumThreads", 1)
-        gmsh.model.add("organ")
+        gmsh.model.add("respfit-organ")
         s = gmsh.model.addDiscreteEntity(2)
         gmsh.model.mesh.addNodes(2, s, np.arange(1, len(v) + 1).tolist(), v.ravel().tolist())
         gmsh.model.mesh.addElementsByType(s, 2, [], (f + 1).ravel().tolist())
@@ -118,7 +120,9 @@ def tetrahedralize_coarse(surface: Surface, *, edge_length_mm: float, boundary_v
         tags, coords, _ = gmsh.model.mesh.getNodes()
         types, _, elements = gmsh.model.mesh.getElements(3)
     finally:
-        gmsh.finalize()
+        gmsh.model.remove()
+        if owns:
+            gmsh.finalize()
     if 4 not in list(types):  # 4: linear tetrahedron
         raise MeshingError(f"gmsh produced no tetrahedra for the {len(v)}-vertex coarse surface")
     tags = np.asarray(tags, dtype=np.int64)
