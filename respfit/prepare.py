@@ -154,7 +154,8 @@ class PrepareSettings:
                    **settings)
 
     def check_tetrahedral_organs(self, organs) -> None:
-        """Every organ to tetrahedralise has an edge length and an envelope."""
+        """Every organ to tetrahedralise has an edge length, gmsh's boundary vertex count
+        (with the gmsh mesher) and fTetWild's envelope (fTetWild is gmsh's fallback)."""
         for organ in organs:
             if organ not in self.tet_edge_mm:
                 raise InputError(f"tetrahedron edge length: no value for {organ} "
@@ -474,7 +475,8 @@ def _run_jobs(pool, sources, label_map, organs, settings, staging, reference):
             if result["state"] == reference:
                 for organ in tet_organs:
                     rel = result["organs"][organ]["file"]
-                    log.info("tetrahedralising %s (%s, edge %.1f mm)...", organ, settings.tet_mesher, settings.tet_edge_mm[organ])
+                    log.info("tetrahedralising %s (%s, edge %.1f mm)...", organ, settings.tet_mesher,
+                             settings.tet_edge_mm[organ])
                     tet_futures[pool.submit(_organ_tetrahedra, organ, str(staging), rel, settings.tet_mesher,
                                             float(settings.tet_edge_mm[organ]),
                                             int(settings.tet_boundary_vertices.get(organ, 0)),
