@@ -155,7 +155,8 @@ def test_gmsh_failure_falls_back_to_ftetwild_and_says_so(toy_pair, tmp_path, mon
     monkeypatch.setattr(tetra, "tetrahedralize_coarse", refuse)
     p = prepare([toy_pair / "inhale.nii.gz"], tmp_path / "b", organs=["liver"], workers=1, settings=FAST_TETS)
     info = p.manifest["tetrahedra"]["liver"]
-    assert info["mesher"] == "ftetwild" and "gmsh failed" in info["mesher_note"] and "not deterministic" in info["mesher_note"]
+    assert info["mesher"] == "ftetwild"
+    assert "gmsh failed" in info["mesher_note"] and "not deterministic" in info["mesher_note"]
     assert (p.tetmesh("liver").signed_volumes > 0).all()
 
 
