@@ -115,7 +115,7 @@ class PrepareSettings:
     min_organ_volume_mm3: float = 1000.0
     diaphragm_thickness_mm: float = 5.0
     diaphragm_max_gap_mm: float = 15.0
-    tet_mesher: str = "gmsh"
+    tet_mesher: str = TETRAHEDRA_PRESETS["fast"]["tet_mesher"]
     tet_edge_mm: dict = field(default_factory=lambda: _preset("tet_edge_mm"))
     tet_boundary_vertices: dict = field(default_factory=lambda: _preset("tet_boundary_vertices"))
     tet_epsilon: dict | float = field(default_factory=lambda: _preset("tet_epsilon", "ftetwild"))
@@ -314,27 +314,29 @@ def _state_surfaces(source: StateSource, label_map: LabelMap, organs: tuple[str,
     return {"state": source.name, "organs": reports, "time_s": round(time.perf_counter() - start, 3)}
 
 
-def _organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, mesher: str, edge_mm: float,
-                      boundary_vertices: int, epsilon: float, stop_energy: float, coarsen: bool) -> dict:
-    """Worker: tetrahedra of one reference organ and the surface's embedding. With
-    ``mesher="gmsh"``, fTetWild (``epsilon``, ``stop_energy``, ``coarsen``) is the
-    fallback when gmsh cannot mesh the decimated surface; the report says which ran."""
+def _organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, settings: PrepareSettings) -> dict:
+    """Worker: tetrahedra of one reference organ and the surface's embedding. With the
+    gmsh mesher, fTetWild is the fallback when gmsh cannot mesh the decimated surface;
+    the report says which ran."""
     from .meshing import tetra
     from .meshing.surface import MeshingError
 
     t0 = time.perf_counter()
     surface = bundle.read_surface(Path(out_dir) / surface_rel)
-    used, note = mesher, None
+    edge_mm = float(settings.tet_edge_mm[organ])
+    used, note = settings.tet_mesher, None
     mesh = None
-    if mesher == "gmsh":
+    if used == "gmsh":
+        boundary_vertices = int(settings.tet_boundary_vertices[organ])
         try:
             mesh = tetra.tetrahedralize_coarse(surface, edge_length_mm=edge_mm, boundary_vertices=boundary_vertices)
         except MeshingError as exc:
             used, note = "ftetwild", f"gmsh failed ({exc}); fTetWild used instead, which is not deterministic"
             log.warning("%s: %s", organ, note)
     if mesh is None:
-        mesh = tetra.tetrahedralize(surface, edge_length_mm=edge_mm, epsilon=epsilon, stop_energy=stop_energy,
-                                    coarsen=coarsen)
+        epsilon, coarsen = settings.epsilon_for(organ), bool(settings.tet_coarsen.get(organ, False))
+        mesh = tetra.tetrahedralize(surface, edge_length_mm=edge_mm, epsilon=epsilon,
+                                    stop_energy=settings.tet_stop_energy, coarsen=coarsen)
     t_tet = time.perf_counter() - t0
     embedding, outside = tetra.embed(surface.vertices, mesh)
     bundle.write_tetmesh(Path(out_dir) / bundle.tetmesh_path(organ), mesh)
@@ -477,11 +479,7 @@ def _run_jobs(pool, sources, label_map, organs, settings, staging, reference):
                     rel = result["organs"][organ]["file"]
                     log.info("tetrahedralising %s (%s, edge %.1f mm)...", organ, settings.tet_mesher,
                              settings.tet_edge_mm[organ])
-                    tet_futures[pool.submit(_organ_tetrahedra, organ, str(staging), rel, settings.tet_mesher,
-                                            float(settings.tet_edge_mm[organ]),
-                                            int(settings.tet_boundary_vertices.get(organ, 0)),
-                                            settings.epsilon_for(organ), settings.tet_stop_energy,
-                                            bool(settings.tet_coarsen.get(organ, False)))] = organ
+                    tet_futures[pool.submit(_organ_tetrahedra, organ, str(staging), rel, settings)] = organ
     tet_reports: dict = {}
     for future in cf.as_completed(tet_futures):
         organ = tet_futures[future]
