@@ -299,7 +299,10 @@ def main() -> int:
         print("   (skipped: the bundle has no exhale state)")
     else:
         from respfit.optimizers import get_optimizer, run
+        from respfit.optimizers.fitness import plain_fitness
         from respfit.problem import RespirationProblem
+
+        plain = plain_fitness()  # the fitness the fits below minimise (basic-ga's)
 
         optima, problems = {}, {}
         for membership in ("hard", "smooth"):
@@ -309,13 +312,9 @@ def main() -> int:
             problems[membership] = problem
             e = problem.errors(optima[membership])
             print(f"   {membership:>6}: fitted in {time.perf_counter() - t:.1f} s, E_RMS diaphragm {e[0]:.2f} mm, "
-                  f"liver {e[1]:.2f} mm, fitness {0.33 * e[0] + 0.67 * e[1]:.2f} mm")
+                  f"liver {e[1]:.2f} mm, fitness {plain(e[None])[0]:.2f} mm")
         ident = problems["hard"].identity_errors()
-        print(f"   reference (no motion) fitness {0.33 * ident[0] + 0.67 * ident[1]:.2f} mm")
-
-        def fitness(membership, row):
-            e = problems[membership].errors(row)
-            return 0.33 * e[0] + 0.67 * e[1]
+        print(f"   reference (no motion) fitness {plain(ident[None])[0]:.2f} mm")
 
         names = NAMES if not args.quick else ("plane_d", "d_ribs", "force_z", "d_diaph")
         print(f"   {'parameter':<22} {'hard max jump':>14} {'#>0.1':>6} {'smooth max jump':>16} {'#>0.1':>6}")
@@ -325,13 +324,9 @@ def main() -> int:
             out = []
             for membership in ("hard", "smooth"):
                 best = optima[membership]
-                values = np.clip(best[i] + np.linspace(-0.05, 0.05, 21) * span, S.lower[i], S.upper[i])
-                f = []
-                for v in values:
-                    row = best.copy()
-                    row[i] = v
-                    f.append(fitness(membership, row))
-                jumps = np.abs(np.diff(f))
+                rows = np.repeat(best[None], 21, axis=0)
+                rows[:, i] = np.clip(best[i] + np.linspace(-0.05, 0.05, 21) * span, S.lower[i], S.upper[i])
+                jumps = np.abs(np.diff(plain(problems[membership].evaluate(rows))))
                 out.append((jumps.max(), int((jumps > 0.1).sum())))
             print(f"   {name:<22} {out[0][0]:>14.3f} {out[0][1]:>6} {out[1][0]:>16.3f} {out[1][1]:>6}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
