@@ -156,21 +156,25 @@ class _Progress:
         self.first: tuple[float, int] | None = None  # (time, evaluations) after the first generation
         self.report = report or log.info
 
-    def _remaining(self, now: float, evaluations: int) -> float:
+    def _remaining(self, now: float, evaluations: int, *, from_start: bool) -> float:
+        """Seconds the rest of the budget takes at the rate since the first generation
+        (since the start, for the first line itself)."""
         left = max(self.budget - evaluations, 0)
-        if self.first is not None and evaluations > self.first[1] and now > self.first[0]:
-            return left * (now - self.first[0]) / (evaluations - self.first[1])
-        return left * (now - self.start) / evaluations if evaluations > 0 else float("nan")
+        t0, e0 = (self.start, 0) if from_start else self.first
+        if evaluations <= e0 or now <= t0:
+            return float("nan")
+        return left * (now - t0) / (evaluations - e0)
 
     def __call__(self, state, record) -> None:
         now = time.perf_counter()
-        remaining = self._remaining(now, record.evaluations)
-        if self.first is None:
+        first_line = self.first is None
+        if first_line:
             self.first = (now, record.evaluations)
         done = record.evaluations >= self.budget or state.stop_reason is not None
         if now - self.last < self.every and not done:
             return
         self.last = now
+        remaining = self._remaining(now, record.evaluations, from_start=first_line)
         elapsed = now - self.start
         sig = (record.info or {}).get("sigma")
         sigma = f", sigma {sig['min']:.3g}-{sig['max']:.3g}" if sig else ""

@@ -137,10 +137,9 @@ def test_tetrahedra_are_positive_and_embed_the_surface(toy_bundle):
 
 
 def test_preparing_twice_gives_the_same_bundle_bit_for_bit(toy_pair, toy_bundle, tmp_path):
-    from respfit.prepare import PrepareSettings as Settings
-
+    # FAST_TETS are the toy bundle's settings (tests/conftest.py)
     again = prepare([toy_pair / "inhale.nii.gz", toy_pair / "exhale.nii.gz"], tmp_path / "again", workers=1,
-                    settings=Settings(tet_edge_mm={"liver": 15.0, "diaphragm": 8.0}))
+                    settings=FAST_TETS)
     assert again.manifest["files"] == toy_bundle.manifest["files"]  # sha256 of every surface, mesh and embedding
     assert any(name.startswith("tetra/") for name in again.manifest["files"])
 
