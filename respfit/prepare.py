@@ -18,6 +18,7 @@ interrupted or failed prepare leaves no bundle behind.
 from __future__ import annotations
 
 import concurrent.futures as cf
+from concurrent.futures.process import BrokenProcessPool
 import logging
 import multiprocessing
 import os
@@ -34,7 +35,7 @@ import numpy as np
 from . import patient as bundle
 from ._io import atomic_directory, atomic_write_json
 from ._version import __version__
-from .errors import InputError, OutputExistsError
+from .errors import InputError, OutputExistsError, worker_died
 from .imaging import StateSource, labels_present, read_labels, scan_inputs
 from .labelmaps import MESHED_ORGANS, LabelMap, load_label_map
 
@@ -418,8 +419,12 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
                 if workers > 1 else _Inline())
         try:
             state_reports, tet_reports = _run_jobs(pool, readable, label_map, organs, settings, staging, reference)
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
+        except BaseException as exc:
+            # wait for the jobs already running: they write into the staging folder,
+            # which is removed on the way out (not waiting left it behind, half-written)
+            pool.shutdown(wait=True, cancel_futures=True)
+            if isinstance(exc, BrokenProcessPool):
+                raise worker_died("prepare") from None
             raise
         pool.shutdown(wait=True)
         manifest = _manifest(sources, label_map, organs, reference, settings, state_reports,

@@ -22,13 +22,14 @@ needs the usual ``if __name__ == "__main__":`` guard.
 from __future__ import annotations
 
 import concurrent.futures as cf
+from concurrent.futures.process import BrokenProcessPool
 import multiprocessing
 import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError, RespfitError, SettingsError
+from .errors import InputError, SettingsError, worker_died
 from .metrics import SurfaceMetric
 from .optimizers.fitness import DEFAULT_ALPHA, AdaptiveWeightedSum, WeightedSum, plain_fitness
 
@@ -94,10 +95,7 @@ class RespirationProblem:
         from .model.parameters import DEFAULT_SPACE, ParameterSpace
         from .model.respiration import RespirationModel
 
-        patient.check_state(state)
-        if state == patient.reference:
-            others = ", ".join(patient.target_states) or "none"
-            raise InputError(f"state {state!r} is the reference (inhale) state itself; fit another state: {others}")
+        patient.check_target_state(state)
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise InputError(f"workers: expected a whole number >= 1, got {workers!r}")
         self.patient = patient
@@ -182,13 +180,9 @@ class RespirationProblem:
             futures = [self._executor().submit(_worker_evaluate, X[idx]) for idx in chunks]
             try:
                 F = np.concatenate([f.result() for f in futures], axis=0)
-            except cf.process.BrokenProcessPool:
+            except BrokenProcessPool:
                 self._pool = None
-                raise RespfitError(
-                    "a worker process of the fitting problem died; if you call respfit from a script "
-                    "with workers > 1, put the calls under 'if __name__ == \"__main__\":' (worker "
-                    "processes import the script again), or use workers=1"
-                ) from None
+                raise worker_died("the fitting problem") from None
         self.evaluations += len(X)
         return F
 

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import gzip
 import json
+import multiprocessing
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -373,6 +376,34 @@ def test_failure_in_a_later_state_leaves_nothing(toy_pair, tmp_path):
     with pytest.raises(InputError, match="exhale.nii.gz.*ribs labels"):
         prepare([toy_pair / "inhale.nii.gz", broken], tmp_path / "b", organs=["ribs"], workers=1)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["exhale.nii.gz"]
+
+
+def test_a_failing_worker_leaves_nothing_while_the_other_still_writes(toy_pair, tmp_path):
+    # the exhale job fails at once (no liver), while the inhale job goes on writing its
+    # surfaces into the staging folder: the folder was once removed under it, recreated
+    # by its next write and left behind
+    labels = toy_patient()
+    labels[labels == 1] = 0
+    broken = write_labels(tmp_path / "exhale.nii.gz", labels, SMALL)
+    with pytest.raises(InputError, match="exhale.nii.gz.*liver labels"):
+        prepare([toy_pair / "inhale.nii.gz", broken], tmp_path / "b", workers=2)
+    for child in multiprocessing.active_children():  # any worker still running: let it finish
+        child.join(timeout=120)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["exhale.nii.gz"]
+
+
+def test_a_script_without_a_main_guard_gets_told_how_to_fix_it(toy_pair, tmp_path):
+    # spawned workers import the calling script again; without the guard they die
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from respfit.prepare import prepare\n"
+        f"prepare([{str(toy_pair / 'inhale.nii.gz')!r}], {str(tmp_path / 'b')!r}, organs=['ribs'], workers=2)\n")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode != 0
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("respfit.errors.WorkerError: a worker process of prepare died")
+    assert "__main__" in last and "workers=1" in last
+    assert not (tmp_path / "b").exists()
 
 
 def test_bad_arguments(toy_pair, tmp_path):
