@@ -252,7 +252,7 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
     elif isinstance(states, str):
         states = [states]
     for s in states:
-        patient.check_state(s)
+        patient.check_target_state(s)
     alpha = DEFAULT_ALPHA if alpha is None else float(alpha)
     header = {
         "bundle_manifest_sha256": patient.manifest_sha256, "optimizer": optimizer,
@@ -285,6 +285,8 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
         ckpt_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(header_file, header)
 
+    log.info("fitting with %s, budget %d evaluations per run, %d worker(s); result -> %s",
+             optimizer, budget, workers, output)
     result = {
         "format": RESULT_FORMAT, "respfit_version": __version__,
         "bundle": str(patient.path.resolve()), "bundle_manifest_sha256": patient.manifest_sha256,

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import BundleError
+from .errors import BundleError, InputError
 from .geometry import Embedding, Surface, TetMesh
 from .imaging import ImageGeometry
 
@@ -144,6 +144,15 @@ class Patient:
         """``state`` if the bundle has it, else a :class:`BundleError` listing the states."""
         if state not in self.states:
             raise BundleError(f"bundle {self.path} has no state {state!r}; its states are {', '.join(self.states)}")
+        return state
+
+    def check_target_state(self, state: str) -> str:
+        """``state`` if the bundle has it and it is not the reference, else a
+        :class:`BundleError` (unknown state) or :class:`InputError` (the reference)."""
+        self.check_state(state)
+        if state == self.reference:
+            others = ", ".join(self.target_states) or "none"
+            raise InputError(f"state {state!r} is the reference (inhale) state itself; fit another state: {others}")
         return state
 
     def check_organ(self, organ: str, *, tetrahedra: bool = False) -> str:

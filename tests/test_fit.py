@@ -170,7 +170,8 @@ def test_bad_input_is_a_clear_error(toy_bundle, tmp_path, capsys, monkeypatch):
         assert main(args) == 2, args
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err, (args, err)
-    assert not list(tmp_path.glob("*.json"))
+        assert "fitting with" not in err, (args, err)  # refused before it starts, not after
+    assert not list(tmp_path.iterdir())  # no result, no checkpoints
 
 
 def test_show_prints_a_summary_and_writes_plot_and_maps(adaptive_result, tmp_path, capsys):

@@ -49,7 +49,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    import logging
     import os
     from pathlib import Path
 
@@ -58,7 +57,7 @@ def run(args) -> int:
 
     patient = open_bundle(args)
     settings = parse_settings(args.optimizer, args.settings)
-    states = None if args.state in (None, "all") else args.state
+    states = None if args.state in (None, "all") else patient.check_target_state(args.state)
     weights = None
     budget = args.budget
     if args.weights_from:
@@ -70,8 +69,6 @@ def run(args) -> int:
     budget = DEFAULT_BUDGET if budget is None else budget
     workers = args.workers if args.workers is not None else max(1, min(os.cpu_count() or 1, 2))
     output = Path(args.output) if args.output else Path(f"fit-{args.optimizer}.json")
-    logging.getLogger("respfit").info("fitting with %s, budget %d evaluations per run, %d worker(s); result -> %s",
-                                      args.optimizer, budget, workers, output)
     result = fit(patient.path, optimizer=args.optimizer, states=states, runs=args.runs, seed=args.seed,
                  budget=budget, workers=workers, settings=settings, weights=weights, output=output,
                  resume=args.resume, force=args.force, model_settings={"membership": args.membership},
