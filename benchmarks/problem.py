@@ -5,9 +5,11 @@ on 1 and 2 workers.
 
 On phantom case A (``--scale`` shrinks the grid only; ~2,000 surface vertices per
 organ), prepared once. Prints the median time of the model, the metric and the
-whole evaluation for one candidate, the one-off build cost of the problem, and the
-throughput of a 200-candidate batch on 1 and 2 worker processes (after their
-start-up), with the 2-worker speed-up and a check that both give identical rows.
+whole evaluation for one candidate; the metric with its caches warm (one surface
+measured back to back: the floor of its exact queries); the one-off build cost of
+the problem; and the throughput of a 200-candidate batch on 1 and 2 worker
+processes (after their start-up), with the 2-worker speed-up and a check that both
+give identical rows.
 """
 
 from __future__ import annotations
@@ -70,6 +72,10 @@ def main(argv=None):
         t_metric_near = statistics.median(
             median(lambda s=s: [problem.metrics[o].rms(s[o]) for o in OBJECTIVES], 1) for s in sims_near)
         t_eval_near = statistics.median(median(lambda x=x: problem.errors(x), 1) for x in near)
+        # the same surface measured back to back: every cache warm, the floor of the queries
+        t_metric_warm = statistics.median(
+            median(lambda s=s: [problem.metrics[o].rms(s[o]) for o in OBJECTIVES], 20) for s in sims_near[:5])
+        n_queries = sum(problem.metrics[o].quadrature.n_samples for o in OBJECTIVES)
         e_near = np.median([problem.errors(x) for x in near[:10]], axis=0)
         print(f"problem build (model + two metric accelerators): {build:.2f} s")
         print("one evaluation, one core (median over 40 candidates):")
@@ -78,6 +84,9 @@ def main(argv=None):
         print(f"  {'metric (both organs)':<28} {t_metric * 1e3:8.2f} ms {t_metric_near * 1e3:8.2f} ms")
         print(f"  {'whole evaluation':<28} {t_eval * 1e3:8.2f} ms {t_eval_near * 1e3:8.2f} ms"
               f"   ({1 / t_eval:.0f} / {1 / t_eval_near:.0f} evaluations/s)")
+        print(f"  {'metric, warm caches':<28} {'':>8}    {t_metric_warm * 1e3:8.2f} ms"
+              f"   (one surface back to back: {1e9 * t_metric_warm / n_queries:.0f} ns per query,"
+              f" {n_queries} queries; model + this = {(t_model + t_metric_warm) * 1e3:.2f} ms)")
         rows, ref = [], None
         for w in (1, 2):
             with PeakMemory() as peak, RespirationProblem(patient, "exhale", workers=w) as p:
