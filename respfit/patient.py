@@ -82,11 +82,30 @@ def _drop_ply_timestamp(path: Path) -> None:
         path.write_bytes(header + data[end:])
 
 
+class _Readable:
+    """Turns any failure to read a bundle file into a BundleError naming it: meshio
+    calls sys.exit on some damaged files, numpy and zipfile raise their own errors."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        if kind is None or issubclass(kind, (BundleError, KeyboardInterrupt)):
+            return False
+        detail = f"exit status {exc.code}" if isinstance(exc, SystemExit) else f"{kind.__name__}: {exc}"
+        raise BundleError(f"{self.path}: cannot be read ({detail}); the bundle is damaged, "
+                          "prepare it again with 'respfit prepare'") from None
+
+
 def read_surface(path: str | os.PathLike) -> Surface:
     import meshio
 
-    mesh = meshio.read(str(path), file_format="ply")
-    return Surface(mesh.points, mesh.cells_dict["triangle"])
+    with _Readable(path):
+        mesh = meshio.read(str(path), file_format="ply")
+        return Surface(mesh.points, mesh.cells_dict["triangle"])
 
 
 def write_tetmesh(path: str | os.PathLike, mesh: TetMesh) -> None:
@@ -100,8 +119,9 @@ def write_tetmesh(path: str | os.PathLike, mesh: TetMesh) -> None:
 def read_tetmesh(path: str | os.PathLike) -> TetMesh:
     import meshio
 
-    mesh = meshio.read(str(path), file_format="vtu")
-    return TetMesh(mesh.points, mesh.cells_dict["tetra"])
+    with _Readable(path):
+        mesh = meshio.read(str(path), file_format="vtu")
+        return TetMesh(mesh.points, mesh.cells_dict["tetra"])
 
 
 def write_embedding(path: str | os.PathLike, embedding: Embedding) -> None:
@@ -111,7 +131,7 @@ def write_embedding(path: str | os.PathLike, embedding: Embedding) -> None:
 
 
 def read_embedding(path: str | os.PathLike) -> Embedding:
-    with np.load(path) as data:
+    with _Readable(path), np.load(path) as data:
         return Embedding(data["tet"], data["bary"])
 
 

@@ -207,6 +207,20 @@ def test_bundle_validation_catches_damage(toy_bundle, tmp_path):
         toy_bundle.surface("phase03", "liver")
 
 
+@pytest.mark.parametrize("damage", ["empty", "truncated", "garbage"])
+@pytest.mark.parametrize("rel", ["surfaces/exhale/liver.ply", "tetra/liver.vtu", "tetra/liver.embedding.npz"])
+def test_a_damaged_mesh_file_is_a_bundle_error_not_an_exit(toy_bundle, tmp_path, rel, damage):
+    # read without the hash check (as worker processes do): meshio calls sys.exit on
+    # some damaged files, which would end the caller's session
+    copy = tmp_path / "copy"
+    shutil.copytree(toy_bundle.path, copy)
+    data = (copy / rel).read_bytes()
+    (copy / rel).write_bytes({"empty": b"", "truncated": data[: len(data) // 2], "garbage": b"PK\x03\x04 no"}[damage])
+    with pytest.raises(BundleError, match=f"{rel}: cannot be read .*prepare it again"):
+        patient = respfit.load_patient(copy, verify_hashes=False)
+        patient.surface("exhale", "liver"), patient.tetmesh("liver"), patient.embedding("liver")
+
+
 def test_default_output_is_found_without_naming_it(toy_pair, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     code = main(["prepare", str(toy_pair / "inhale.nii.gz"), "--organs", "ribs"])
