@@ -228,8 +228,9 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
     from .optimizers import Checkpoint, get_optimizer, get_optimizer_class, load_checkpoint
     from .optimizers import resume as resume_run
     from .optimizers import run as run_opt
-    from .optimizers.fitness import DEFAULT_ALPHA
+    from .optimizers.fitness import DEFAULT_ALPHA, plain_fitness
     from .patient import load_patient
+    from .model.respiration import ModelSettings
     from .problem import OBJECTIVES, RespirationProblem, scalarization_for
 
     output = Path(output)
@@ -241,7 +242,18 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"--seed must be a whole number >= 0, got {seed!r}")
     settings = dict(settings or {})
-    scalarization_for(optimizer, weights=weights, adaptive_rule=adaptive_rule)  # checked before any work
+    # every argument is checked before anything is written (a refused call must not
+    # leave checkpoints that block the corrected one)
+    alpha = float(plain_fitness(DEFAULT_ALPHA if alpha is None else alpha).weights[0])  # checks alpha
+    scal = scalarization_for(optimizer, alpha=alpha, weights=weights, adaptive_rule=adaptive_rule)
+    if weights is not None and scal.n_objectives != len(OBJECTIVES):
+        raise InputError(f"weights: got {scal.n_objectives} values; expected {len(OBJECTIVES)}, one per organ "
+                         f"({', '.join(OBJECTIVES)})")
+    if progress is not None and not callable(progress):
+        raise InputError(f"progress: expected a function taking one line of text, got {type(progress).__name__}")
+    if model_settings is not None and not isinstance(model_settings, dict):
+        raise InputError(f"model_settings: expected a dict of model settings, got {type(model_settings).__name__}")
+    ModelSettings.from_options(**(model_settings or {}))
     opt_cls = get_optimizer_class(optimizer)
     full_settings = get_optimizer(optimizer, **settings).validated_settings()  # checked before any work
     patient = load_patient(bundle)
@@ -251,9 +263,13 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
             raise InputError(f"bundle {patient.path} has only the reference state {patient.reference!r}: nothing to fit")
     elif isinstance(states, str):
         states = [states]
-    for s in states:
+    states = list(states)
+    if not states:
+        raise InputError(f"states: none given; give one or more of {', '.join(patient.target_states)}, or None for all")
+    for i, s in enumerate(states):
         patient.check_target_state(s)
-    alpha = DEFAULT_ALPHA if alpha is None else float(alpha)
+        if s in states[:i]:
+            raise InputError(f"states: {s!r} is given twice; use runs= to fit a state more than once")
     header = {
         "bundle_manifest_sha256": patient.manifest_sha256, "optimizer": optimizer,
         "settings": full_settings, "seed": int(seed),

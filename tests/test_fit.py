@@ -174,6 +174,25 @@ def test_bad_input_is_a_clear_error(toy_bundle, tmp_path, capsys, monkeypatch):
     assert not list(tmp_path.iterdir())  # no result, no checkpoints
 
 
+@pytest.mark.parametrize("kwargs, error, message", [
+    ({"alpha": 5}, SettingsError, "alpha: got 5"),
+    ({"alpha": "x"}, SettingsError, "alpha: got 'x'"),
+    ({"optimizer": "nelder-mead", "weights": (1, 2, 3)}, InputError, "weights: got 3 values; expected 2"),
+    ({"optimizer": "nelder-mead", "weights": "ab"}, SettingsError, "expected one number per objective"),
+    ({"model_settings": {"foo": 1}}, SettingsError, "unknown model setting"),
+    ({"model_settings": [1]}, InputError, "model_settings: expected a dict"),
+    ({"progress": 3}, InputError, "progress: expected a function"),
+    ({"states": []}, InputError, "states: none given"),
+    ({"states": ["exhale", "exhale"]}, InputError, "'exhale' is given twice"),
+])
+def test_a_refused_fit_writes_nothing(toy_bundle, tmp_path, kwargs, error, message):
+    # a refusal once left a checkpoint folder behind, so the corrected call was refused too
+    out = tmp_path / "fit.json"
+    with pytest.raises(error, match=message):
+        fit(toy_bundle.path, output=out, budget=50, **kwargs)
+    assert not list(tmp_path.iterdir())
+
+
 def test_show_prints_a_summary_and_writes_plot_and_maps(adaptive_result, tmp_path, capsys):
     path, result = adaptive_result
     out = tmp_path / "report"

@@ -38,7 +38,11 @@ DEFAULT_ALPHA = 0.33
 
 
 def _weights(values, *, what: str) -> np.ndarray:
-    w = np.array(values, dtype=np.float64).reshape(-1)
+    try:
+        w = np.array(values, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise SettingsError(f"{what}: got {values!r}; expected one number per objective, "
+                            "for example (0.33, 0.67)") from None
     if w.size == 0 or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
         raise SettingsError(
             f"{what}: got {list(np.atleast_1d(values))}; expected one finite, non-negative "
