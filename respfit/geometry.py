@@ -2,7 +2,8 @@
 
 All points are ``float64`` in world millimetres: the image's physical (LPS)
 coordinates as SimpleITK reports them, direction matrix applied. Index arrays are
-``int64``. Arrays are converted once, here, at construction.
+``int64``. Arrays are converted once, here, at construction, into private read-only
+copies (``with_vertices`` makes a new value instead).
 """
 
 from __future__ import annotations
@@ -14,8 +15,22 @@ import numpy as np
 from .errors import InputError
 
 
+def _frozen(array: np.ndarray) -> np.ndarray:
+    """A private, read-only copy: the value types own their arrays, so neither the
+    caller's later writes nor a write into a cached surface can change them."""
+    out = np.array(array, order="C", copy=True)
+    out.setflags(write=False)
+    return out
+
+
 def _points(name: str, array, width: int) -> np.ndarray:
-    out = np.ascontiguousarray(array, dtype=np.float64)
+    try:
+        raw = np.asarray(array)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: expected an (n, {width}) array of numbers, got {type(array).__name__} ({exc})") from None
+    if raw.dtype.kind not in "biuf":
+        raise InputError(f"{name}: expected real numbers (world mm), got {raw.dtype} values")
+    out = _frozen(raw.astype(np.float64, copy=False))
     if out.ndim != 2 or out.shape[1] != width:
         raise InputError(f"{name}: expected an (n, {width}) array, got shape {out.shape}")
     if not np.isfinite(out).all():
@@ -23,8 +38,20 @@ def _points(name: str, array, width: int) -> np.ndarray:
     return out
 
 
+def _index_array(name: str, array) -> np.ndarray:
+    try:
+        raw = np.asarray(array)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name}: expected an array of whole numbers, got {type(array).__name__} ({exc})") from None
+    if raw.dtype.kind == "f" and raw.size and not (np.isfinite(raw).all() and (raw == np.round(raw)).all()):
+        raise InputError(f"{name}: expected whole numbers, got fractional, NaN or inf values")
+    if raw.dtype.kind not in "iuf" and raw.size:
+        raise InputError(f"{name}: expected whole numbers, got {raw.dtype} values")
+    return _frozen(raw.astype(np.int64, copy=False))
+
+
 def _indices(name: str, array, width: int, n_points: int) -> np.ndarray:
-    out = np.ascontiguousarray(array, dtype=np.int64)
+    out = _index_array(name, array)
     if out.ndim != 2 or out.shape[1] != width:
         raise InputError(f"{name}: expected an (m, {width}) index array, got shape {out.shape}")
     if out.size and (out.min() < 0 or out.max() >= n_points):
@@ -116,7 +143,7 @@ class Embedding:
     bary: np.ndarray
 
     def __post_init__(self):
-        tet = np.ascontiguousarray(self.tet, dtype=np.int64)
+        tet = _index_array("embedding tetrahedra", self.tet)
         bary = _points("barycentric coordinates", self.bary, 4)
         if tet.shape != (len(bary),):
             raise InputError(f"embedding: {tet.shape[0]} tetrahedron indices for {len(bary)} vertices")

@@ -494,3 +494,30 @@ def test_bad_settings_list_the_valid_values():
         SurfaceMetric(s.faces, s, distance_options={"cellsize": 1.0})
     with pytest.raises(TypeError):
         SurfaceDistance(s, 1.0)  # options are keyword-only
+
+
+def test_surfaces_own_read_only_copies_of_their_arrays():
+    # a surface once kept the caller's array: changing it later moved the surface
+    # under an accelerator already built for it, and a cached surface could be
+    # changed in place, silently corrupting every later fit
+    s = small_blob()
+    v = np.array(s.vertices)
+    surface = Surface(v, s.faces)
+    acc = SurfaceDistance(surface, margin=1.0)
+    before = acc.distance(v[:5] + 1.0)
+    v *= 2.0
+    assert not np.shares_memory(surface.vertices, v)
+    assert np.array_equal(acc.distance(surface.vertices[:5] + 1.0), before)
+    with pytest.raises(ValueError, match="read-only"):
+        surface.vertices[0, 0] = 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        surface.faces[0, 0] = 1
+
+
+@pytest.mark.parametrize("faces, message", [
+    ([[0, 1, 2.7]], "whole numbers"), ([[0, 1, np.nan]], "whole numbers"), ([["0", "1", "2"]], "whole numbers"),
+])
+def test_face_indices_must_be_whole_numbers(faces, message):
+    with pytest.raises(InputError, match=message):
+        Surface(np.eye(3), faces)
+    assert np.array_equal(Surface(np.eye(3), [[0.0, 1.0, 2.0]]).faces, [[0, 1, 2]])  # exact floats are fine

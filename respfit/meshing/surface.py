@@ -152,7 +152,7 @@ def marching_cubes_world(mask: np.ndarray, geometry: ImageGeometry, *, sigma_vox
 
 def _meshset(surface: Surface) -> pymeshlab.MeshSet:
     ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=surface.vertices, face_matrix=surface.faces.astype(np.int32)))
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.array(surface.vertices), face_matrix=surface.faces.astype(np.int32)))
     return ms
 
 
@@ -193,7 +193,7 @@ def decimate(surface: Surface, target_vertices: int, *, tolerance: float = 0.02,
     best = surface
     for _ in range(attempts):
         count = min(max(int(target_faces), 4), len(surface.faces))
-        points, faces = fast_simplification.simplify(surface.vertices, surface.faces.astype(np.int32),
+        points, faces = fast_simplification.simplify(np.array(surface.vertices), surface.faces.astype(np.int32),
                                                      target_count=count, agg=7)
         used = np.unique(faces)
         remap = np.full(len(points), -1, dtype=np.int64)
@@ -306,7 +306,7 @@ def distance_to_raw(surface: Surface, raw: Surface, *, samples: int = 10000) -> 
     """
     ms = pymeshlab.MeshSet()
     for s in (surface, raw):
-        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=s.vertices, face_matrix=s.faces.astype(np.int32)))
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.array(s.vertices), face_matrix=s.faces.astype(np.int32)))
     diag = float(np.linalg.norm(np.ptp(np.vstack([surface.vertices, raw.vertices]), axis=0)))
     big = pymeshlab.PureValue(2 * diag)
     kw = dict(sampleedge=False, sampleface=True, samplenum=samples, maxdist=big)
