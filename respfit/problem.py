@@ -163,14 +163,14 @@ class RespirationProblem:
     def evaluate(self, X) -> np.ndarray:
         """``(n, 15)`` parameter vectors -> ``(n, 2)`` E_RMS (mm), diaphragm and liver.
 
-        Every row must be finite; the model accepts values outside the ranges (the
-        optimisers keep to them). Counts evaluations in :attr:`evaluations`.
+        Every row must be finite and physically valid (an error names the row); values
+        outside the search ranges are accepted (the optimisers keep to them). Counts
+        evaluations in :attr:`evaluations`.
         """
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != len(self.bounds):
-            raise InputError(f"evaluate: expected an (n, {len(self.bounds)}) array of parameter vectors, got shape {X.shape}")
-        if not np.isfinite(X).all():
-            raise InputError("evaluate: parameter vectors contain NaN or inf")
+        if np.ndim(X) != 2 or np.shape(X)[1] != len(self.bounds):
+            raise InputError(f"evaluate: expected an (n, {len(self.bounds)}) array of parameter vectors, "
+                             f"got shape {np.shape(X)}")
+        X = self.space.validate(X, within_ranges=False)  # every row, before any work
         if self.workers == 1 or len(X) < 2 * self.workers:
             F = _evaluate_rows(self, X)
         else:

@@ -69,10 +69,16 @@ def test_bad_states_and_inputs(toy_bundle, problem):
         RespirationProblem(toy_bundle, "inhale")
     with pytest.raises(InputError, match=r"expected an \(n, 15\) array.*\(3, 14\)"):
         problem.evaluate(np.zeros((3, 14)))
-    X = DEFAULT_SPACE.from_unit(np.full((2, 15), 0.5))
-    X[1, 4] = np.nan
-    with pytest.raises(InputError, match="NaN or inf"):
+    X = DEFAULT_SPACE.from_unit(np.full((20, 15), 0.5))
+    X[17, 4] = np.nan
+    with pytest.raises(InputError, match=r"is nan \(row 17\); parameters must be finite"):
         problem.evaluate(X)
+    X[17, 4] = 0.5
+    X[13, 0] = 5.0  # the row is named, not the row within a worker's chunk
+    with pytest.raises(InputError, match=r"liver_compression = 5 .*\(row 13\) outside"):
+        problem.evaluate(X)
+    with pytest.raises(InputError, match="real numbers, got complex"):
+        problem.evaluate(X.astype(complex))
     with pytest.raises(InputError, match="workers"):
         RespirationProblem(toy_bundle, "exhale", workers=0)
 

@@ -269,6 +269,8 @@ def _is_number(v) -> bool:
 
 
 def _shape(what: str, p) -> np.ndarray:
+    if np.iscomplexobj(p):
+        raise InputError(f"{what}: expected real numbers, got complex values")
     try:
         arr = np.asarray(p, dtype=np.float64)
     except (TypeError, ValueError):
