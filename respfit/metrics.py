@@ -304,6 +304,7 @@ def _positive(name: str, value, *, allow_zero: bool = False) -> float:
 
 
 _TOP_CELL_MM = 32.0  # edge of the top cells is cell_size * 2^L >= this
+_MAX_TOP_CELLS = 50_000_000  # a margin beyond this many top cells is a settings error
 _ARRAY_NAMES = ("lo", "dims", "h", "node", "stream")
 _FORMAT = 3
 
@@ -389,15 +390,26 @@ class SurfaceDistance:
 
     # -- construction -------------------------------------------------------
 
-    def _build(self) -> dict:
+    def _grid(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The top grid for the target and settings: origin lo (3,) mm, dims (3,), edge h mm."""
         v = self.target.vertices
-        m = len(self.target.faces)
         levels = max(0, math.ceil(math.log2(_TOP_CELL_MM / self.cell_size)))
         h = self.cell_size * 2.0**levels
         lo = v.min(axis=0) - self.margin
         hi = v.max(axis=0) + self.margin
-        dims = np.maximum(1, np.ceil((hi - lo) / h).astype(np.int64))
+        cells = np.maximum(1.0, np.ceil((hi - lo) / h))
+        if float(np.prod(cells)) > _MAX_TOP_CELLS:
+            raise SettingsError(f"margin: got {self.margin:g} mm, which makes a grid of {np.prod(cells):.3g} top "
+                                f"cells around a {np.ptp(v, axis=0).max():.0f} mm target; use a margin of at most "
+                                "a few hundred mm (points outside the grid still get exact distances)")
+        dims = cells.astype(np.int64)
         lo = lo - 0.5 * (dims * h - (hi - lo))  # centre the padded grid on the box
+        return lo, dims, h
+
+    def _build(self) -> dict:
+        v = self.target.vertices
+        m = len(self.target.faces)
+        lo, dims, h = self._grid()
         slack = 1e-9 * (1.0 + float(np.abs(v).max()))  # rounding in centres and distances
 
         idx = np.indices(dims).reshape(3, -1).T  # C order = (ix * ny + iy) * nz + iz
@@ -496,7 +508,11 @@ class SurfaceDistance:
         missing = [k for k in (*_ARRAY_NAMES, "settings", "fingerprint") if k not in arrays]
         if missing:
             raise InputError(f"SurfaceDistance.from_arrays: missing arrays {missing}; save with to_arrays()")
-        cs, mg, ls, ff = (float(x) for x in np.asarray(arrays["settings"]))
+        try:
+            cs, mg, ls, ff = (float(x) for x in np.asarray(arrays["settings"]))
+        except (TypeError, ValueError):
+            raise InputError("SurfaceDistance.from_arrays: malformed 'settings' (expected 4 numbers); "
+                             "rebuild with SurfaceDistance(target)") from None
         out = cls(target, cell_size=cs, margin=mg, leaf_size=int(ls), far_field=ff,
                   _arrays={k: arrays[k] for k in _ARRAY_NAMES})
         if str(np.asarray(arrays["fingerprint"])) != out._fingerprint():
@@ -504,6 +520,10 @@ class SurfaceDistance:
                 "SurfaceDistance.from_arrays: the arrays were built for another target surface "
                 "(fingerprint mismatch); rebuild with SurfaceDistance(target)"
             )
+        lo, dims, h = out._grid()
+        if not (np.array_equal(out._lo, lo) and np.array_equal(out._dims, dims) and out._h == h):
+            raise InputError("SurfaceDistance.from_arrays: the grid (lo, dims, h) is not the one these settings "
+                             "give for this target; rebuild with SurfaceDistance(target)")
         if not _k.check_tree(out._node, int(np.prod(out._dims)), out._stream, len(target.faces)):
             raise InputError("SurfaceDistance.from_arrays: inconsistent arrays; rebuild with SurfaceDistance(target)")
         return out

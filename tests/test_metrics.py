@@ -437,6 +437,18 @@ def test_save_and_restore_the_accelerator(tmp_path, liver_like):
     del broken["stream"]
     with pytest.raises(InputError, match="missing"):
         SurfaceDistance.from_arrays(target, broken)
+    # a shifted or rescaled grid once restored silently, with distances off by mm
+    for key, change in (("lo", lambda a: a + 5.0), ("h", lambda a: a * 2.0)):
+        broken = dict(acc.to_arrays())
+        broken[key] = change(broken[key])
+        with pytest.raises(InputError, match=r"the grid \(lo, dims, h\)"):
+            SurfaceDistance.from_arrays(target, broken)
+    broken = dict(acc.to_arrays())
+    broken["settings"] = broken["settings"][:3]
+    with pytest.raises(InputError, match="malformed 'settings'"):
+        SurfaceDistance.from_arrays(target, broken)
+    with pytest.raises(SettingsError, match="margin: got 1e\\+09 mm"):
+        SurfaceDistance(target, margin=1e9)
 
 
 def test_metric_survives_pickling_for_process_pools(liver_like):
