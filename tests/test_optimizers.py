@@ -398,6 +398,19 @@ def test_bad_bounds_are_clear_errors(bounds, words):
     assert words in str(err.value)
 
 
+@pytest.mark.parametrize("kwargs, words", [
+    ({"seed": -1}, "seed: got -1"), ({"seed": 1.5}, "seed: got 1.5"), ({"seed": [1, 2]}, "seed: got [1, 2]"),
+    ({"stagnation": True}, "stagnation: got True"), ({"target": "a"}, "target: got 'a'"),
+    ({"max_generations": 0}, "max_generations: got 0"), ({"callbacks": [1]}, "callbacks: got 1"),
+])
+def test_bad_run_arguments_are_clear_errors(kwargs, words):
+    # these reached numpy (or failed mid-run); a list seed ran but was recorded as
+    # "generator", so its result could not be reproduced from the record
+    with pytest.raises(InputError) as err:
+        optimize(sphere, B15, "random-search", budget=10, vectorized=True, **kwargs)
+    assert words in str(err.value)
+
+
 def test_nan_and_wrong_shapes_name_the_optimizer_and_the_objective():
     def nan_row(X):
         F = sphere(X)

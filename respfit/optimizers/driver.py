@@ -336,15 +336,32 @@ def run(optimizer: Optimizer, objective, *, budget: int, seed=None, stagnation: 
     if not hasattr(objective, "evaluate") or not hasattr(objective, "bounds"):
         raise InputError(f"run: objective {objective!r} needs .bounds (d, 2) and .evaluate(X) -> (n, k); "
                          "wrap a function with FunctionObjective")
+    if not (seed is None or isinstance(seed, np.random.Generator)
+            or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0)):
+        raise InputError(f"seed: got {seed!r}; expected a whole number >= 0, None, or a numpy Generator")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     if isinstance(stagnation, (int, np.integer)) and not isinstance(stagnation, bool):
         stagnation = Stagnation(int(stagnation))
+    elif stagnation is not None and not isinstance(stagnation, Stagnation):
+        raise InputError(f"stagnation: got {stagnation!r}; expected a number of generations or a Stagnation rule")
+    if target is not None:
+        try:
+            target = float(target)
+        except (TypeError, ValueError):
+            raise InputError(f"target: got {target!r}; expected a fitness value (a number) or None") from None
+    if max_generations is not None and (isinstance(max_generations, bool) or not isinstance(max_generations, (int, np.integer))
+                                        or max_generations < 1):
+        raise InputError(f"max_generations: got {max_generations!r}; expected a whole number >= 1 or None")
+    callbacks = tuple(callbacks)
+    for cb in callbacks:
+        if not callable(cb):
+            raise InputError(f"callbacks: got {cb!r}; each must be a function callback(state, record)")
     name = _objective_name(objective)
     optimizer.setup(objective.bounds, rng=rng, n_objectives=int(getattr(objective, "n_objectives", 1)),
                     scalarization=getattr(objective, "scalarization", None), budget=budget, objective_name=name)
     state = RunState(optimizer=optimizer, budget=budget,
                      seed=(int(seed) if isinstance(seed, (int, np.integer)) else None if seed is None else "generator"),
-                     objective=name, target=None if target is None else float(target),
+                     objective=name, target=target,
                      max_generations=max_generations, stagnation=stagnation)
     return _drive(state, objective, callbacks)
 
