@@ -395,6 +395,14 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
     labels : a preset name or a JSON/TOML label-map file (default ``respfit``).
     workers : processes (default: up to 2, one per state or organ); 1 runs inline.
     """
+    if isinstance(inputs, (str, os.PathLike)):
+        inputs = [inputs]  # one file (a single state, or a 4D series)
+    if isinstance(organs, str):
+        organs = [o.strip() for o in organs.split(",")]
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise InputError(f"--workers must be a whole number >= 1, got {workers!r}")
+    if settings is not None and not isinstance(settings, PrepareSettings):
+        raise InputError(f"settings: expected a PrepareSettings, got {type(settings).__name__}")
     settings = (settings or PrepareSettings()).validate()
     output = Path(output) if output is not None else Path(bundle.DEFAULT_BUNDLE)
     if output.exists() and not force:

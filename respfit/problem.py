@@ -95,6 +95,12 @@ class RespirationProblem:
         from .model.parameters import DEFAULT_SPACE, ParameterSpace
         from .model.respiration import RespirationModel
 
+        from .patient import Patient
+
+        if not isinstance(patient, Patient):
+            raise InputError(f"patient: expected a loaded bundle (respfit.load_patient(path)), got {type(patient).__name__}")
+        if model_settings is not None and not isinstance(model_settings, dict):
+            raise InputError(f"model_settings: expected a dict of model settings, got {type(model_settings).__name__}")
         patient.check_target_state(state)
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise InputError(f"workers: expected a whole number >= 1, got {workers!r}")
