@@ -25,7 +25,7 @@ import json
 import os
 import re
 from functools import cached_property
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
@@ -191,7 +191,13 @@ class Patient:
         """The prepared surface of ``organ`` in ``state`` (world mm)."""
         key = ("surface", self.check_state(state), self.check_organ(organ))
         if key not in self._cache:
-            self._cache[key] = read_surface(self.path / surface_path(state, organ))
+            file = self.path / surface_path(state, organ)
+            surface = read_surface(file)
+            n = self.manifest["meshes"][state][organ]["vertices"]
+            if len(surface.vertices) != n:
+                raise BundleError(f"{file}: has {len(surface.vertices)} vertices, but {MANIFEST} records {n} for "
+                                  f"{organ} in {state!r}; the bundle is damaged, prepare it again")
+            self._cache[key] = surface
         return self._cache[key]
 
     def tetmesh(self, organ: str) -> TetMesh:
@@ -257,6 +263,57 @@ def load_patient(path: str | os.PathLike | None = None, *, verify_hashes: bool =
     return patient
 
 
+def _check_structure(where: Path, m: dict) -> None:
+    """The manifest's entries have the types the loader relies on, and every listed
+    file lies inside the bundle (a BundleError naming the entry otherwise)."""
+    def bad(entry: str, expected: str):
+        raise BundleError(f"{where}: entry {entry} is not {expected}; the bundle is damaged, prepare it again")
+
+    def names(key):
+        v = m[key]
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v) or len(set(v)) != len(v):
+            bad(repr(key), "a list of distinct names")
+        return v
+
+    states, organs = names("states"), names("organs")
+    if not states:
+        bad("'states'", "a non-empty list")
+    if not isinstance(m["reference"], str):
+        bad("'reference'", "a state name")
+    if not isinstance(m["tetrahedra"], dict):
+        bad("'tetrahedra'", "a table by organ")
+    for organ, t in m["tetrahedra"].items():
+        if not isinstance(t, dict) or not _is_count(t.get("tets")):
+            bad(f"'tetrahedra'/{organ!r}", "a table with a whole-number 'tets'")
+    if not isinstance(m["meshes"], dict):
+        bad("'meshes'", "a table by state")
+    for state in states:
+        per_state = m["meshes"].get(state)
+        if not isinstance(per_state, dict):
+            bad(f"'meshes'/{state!r}", "a table by organ")
+        for organ in organs:
+            if not isinstance(per_state.get(organ), dict) or not _is_count(per_state[organ].get("vertices")):
+                bad(f"'meshes'/{state!r}/{organ!r}", "a table with a whole-number 'vertices'")
+    files = m["files"]
+    if not isinstance(files, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+        bad("'files'", "a table of relative paths and sha256 digests")
+    for rel in files:
+        parts = PurePosixPath(rel).parts
+        if not parts or PurePosixPath(rel).is_absolute() or ".." in parts or "\\" in rel:
+            bad(f"'files'/{rel!r}", "a path inside the bundle")
+    if not isinstance(m["image"], dict):
+        bad("'image'", "a table of the image geometry")
+    try:
+        ImageGeometry.from_json(m["image"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise BundleError(f"{where}: entry 'image' is not a valid image geometry ({type(exc).__name__}: {exc}); "
+                          "the bundle is damaged, prepare it again") from None
+
+
+def _is_count(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
 def _validate(path: Path, manifest: dict, digest: str, *, verify_hashes: bool) -> Patient:
     where = path / MANIFEST
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
@@ -270,6 +327,7 @@ def _validate(path: Path, manifest: dict, digest: str, *, verify_hashes: bool) -
     for key in ("states", "reference", "organs", "tetrahedra", "meshes", "files", "image"):
         if key not in manifest:
             raise BundleError(f"{where}: lacks the {key!r} entry; the bundle is incomplete, prepare it again")
+    _check_structure(where, manifest)
     if manifest["reference"] not in manifest["states"]:
         raise BundleError(f"{where}: reference state {manifest['reference']!r} is not among the states {manifest['states']}")
     files: dict = manifest["files"]

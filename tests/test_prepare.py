@@ -5,6 +5,7 @@ from __future__ import annotations
 import gzip
 import json
 import multiprocessing
+import re
 import shutil
 import subprocess
 import sys
@@ -205,6 +206,35 @@ def test_bundle_validation_catches_damage(toy_bundle, tmp_path):
         respfit.load_patient(tmp_path)
     with pytest.raises(BundleError, match="has no state 'phase03'.*inhale, exhale"):
         toy_bundle.surface("phase03", "liver")
+
+
+@pytest.mark.parametrize("edit, entry", [
+    (lambda m: m.update(states=3), "'states'"),
+    (lambda m: m.update(tetrahedra=["liver"]), "'tetrahedra'"),
+    (lambda m: m.update(meshes={}), "'meshes'/'inhale'"),
+    (lambda m: m.update(image={}), "'image'"),
+    (lambda m: m["files"].update({"/etc/passwd": "0" * 64}), "'files'/'/etc/passwd'"),
+    (lambda m: m["files"].update({"../outside.ply": "0" * 64}), "'files'/'../outside.ply'"),
+    (lambda m: m["meshes"]["exhale"]["liver"].update(vertices="2000"), "'meshes'/'exhale'/'liver'"),
+])
+def test_a_malformed_manifest_is_a_bundle_error_naming_the_entry(toy_bundle, tmp_path, edit, entry):
+    # these raised TypeError or KeyError, and a listed file could lie outside the bundle
+    copy = tmp_path / "copy"
+    shutil.copytree(toy_bundle.path, copy)
+    manifest = json.loads((copy / "patient.json").read_text())
+    edit(manifest)
+    (copy / "patient.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match=f"entry {re.escape(entry)} is not"):
+        respfit.load_patient(copy, verify_hashes=False)
+
+
+def test_a_surface_with_another_vertex_count_than_recorded_is_refused(toy_bundle, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(toy_bundle.path, copy)
+    shutil.copy(copy / "surfaces" / "exhale" / "ribs.ply", copy / "surfaces" / "exhale" / "liver.ply")
+    patient = respfit.load_patient(copy, verify_hashes=False)
+    with pytest.raises(BundleError, match="liver.ply: has .* vertices, but patient.json records"):
+        patient.surface("exhale", "liver")
 
 
 @pytest.mark.parametrize("damage", ["empty", "truncated", "garbage"])
