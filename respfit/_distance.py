@@ -381,12 +381,12 @@ def query_points(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, w
 
 
 @njit(cache=True, error_model="numpy")
-def surface_moments(vertices, faces, face, bary, share_start, share_face, share_weight, with_vertices,
+def surface_moments(vertices, faces, face, bary, share_start, share_face, share_weight, with_vertices, used,
                     tri, tmin, tmax, lo, h, dims, node, stream, stream_f):
     """Area integrals over a moving surface (see metrics.Quadrature for the sample
     arrays). vertices : (n, 3) mm of the measured surface; faces : (m, 3).
     Returns (area mm^2, integral of d^2 mm^4, integral of d mm^3, max d over samples
-    (and over vertices if ``with_vertices``) mm).
+    (and over the vertices ``used`` by faces if ``with_vertices``) mm).
     """
     m = faces.shape[0]
     areas = np.empty(m)
@@ -426,11 +426,15 @@ def surface_moments(vertices, faces, face, bary, share_start, share_face, share_
         s2 += w * d2[u]
         s1 += w * np.sqrt(d2[u])
         dmax2 = max(dmax2, d2[u])
-    if with_vertices:
-        nv = vertices.shape[0]
+    if with_vertices:  # the vertices that faces use (others are not on the surface)
+        nv = used.shape[0]
+        pv = np.empty((nv, 3))
+        for i in range(nv):
+            for c in range(3):
+                pv[i, c] = vertices[used[i], c]
         d2v = np.empty(nv)
         tv = np.empty(nv, np.int64)
-        _nearest(vertices, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, d2v, tv)
+        _nearest(pv, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, d2v, tv)
         for i in range(nv):
             dmax2 = max(dmax2, d2v[i])
     return area, s2, s1, np.sqrt(dmax2)

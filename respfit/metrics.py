@@ -179,6 +179,7 @@ class Quadrature:
         if faces.min() < 0:
             raise InputError(f"faces: indices must be >= 0, got {faces.min()}")
         self.faces = faces
+        self.used_vertices = np.unique(faces)  # (k,) the vertices on the surface
         self.rule = rule
         self.subdivisions = int(subdivisions)
         bary, w = _subdivided(RULES[rule], self.subdivisions)
@@ -583,7 +584,8 @@ class SurfaceError:
 
     rms : E_RMS, the area-weighted root mean square distance.
     mean : the area-weighted mean distance.
-    max : the Hausdorff (one-sided) distance, max over sample points and vertices.
+    max : the Hausdorff (one-sided) distance, max over sample points and the vertices
+      that faces use.
     area : area of the measured surface, mm^2; n_samples : quadrature points used.
     """
 
@@ -644,7 +646,7 @@ class SurfaceMetric:
         q = self.quadrature
         v = _check_vertices(vertices, q.faces)
         area, s2, s1, dmax = _k.surface_moments(v, q.faces, q.face, q.bary, q.share_start, q.share_face,
-                                                q.share_weight, with_vertices, *self.distance._args())
+                                                q.share_weight, with_vertices, q.used_vertices, *self.distance._args())
         if not area > 0.0:
             raise InputError("vertices: the surface has zero area; E_RMS is undefined")
         return area, s2, s1, dmax
@@ -655,7 +657,7 @@ class SurfaceMetric:
         return math.sqrt(max(s2, 0.0) / area)
 
     def error(self, vertices) -> SurfaceError:
-        """E_RMS, mean and Hausdorff (max over sample points and vertices), mm."""
+        """E_RMS, mean and Hausdorff (max over sample points and the vertices faces use), mm."""
         area, s2, s1, dmax = self._moments(vertices, True)
         return SurfaceError(rms=math.sqrt(max(s2, 0.0) / area), mean=s1 / area, max=dmax,
                             area=area, n_samples=self.quadrature.n_samples)

@@ -533,3 +533,11 @@ def test_face_indices_must_be_whole_numbers(faces, message):
     with pytest.raises(InputError, match=message):
         Surface(np.eye(3), faces)
     assert np.array_equal(Surface(np.eye(3), [[0.0, 1.0, 2.0]]).faces, [[0, 1, 2]])  # exact floats are fine
+
+
+def test_hausdorff_ignores_vertices_no_face_uses():
+    # a stray vertex 1,700 mm away once made the Hausdorff distance 1,683 mm
+    s = small_blob()
+    stray = Surface(np.vstack([s.vertices, [[1000.0, 1000.0, 1000.0]]]), s.faces)
+    e = surface_error(stray, s)
+    assert e.max < 1e-9 and e.max == surface_error(s, s).max
