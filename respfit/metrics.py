@@ -169,11 +169,16 @@ class Quadrature:
     """
 
     def __init__(self, faces, *, rule: str = DEFAULT_RULE, subdivisions: int = 1):
-        if rule not in RULES:
+        if not isinstance(rule, str) or rule not in RULES:
             raise SettingsError(f"rule: got {rule!r}, expected one of {list(RULES)}")
         if not isinstance(subdivisions, (int, np.integer)) or isinstance(subdivisions, bool) or subdivisions < 1:
             raise SettingsError(f"subdivisions: got {subdivisions!r}, expected an integer >= 1")
-        faces = np.ascontiguousarray(faces, dtype=np.int64)
+        if isinstance(faces, Surface):
+            raise InputError("faces: got a Surface; pass its faces (surface.faces), the connectivity that stays fixed")
+        try:
+            faces = np.ascontiguousarray(faces, dtype=np.int64)
+        except (TypeError, ValueError):
+            raise InputError(f"faces: expected an (m, 3) array of vertex indices, got {type(faces).__name__}") from None
         if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
             raise InputError(f"faces: expected a non-empty (m, 3) index array, got shape {faces.shape}")
         if faces.min() < 0:
@@ -268,6 +273,8 @@ def _subdivided(rule: Rule, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _check_points(name: str, points) -> np.ndarray:
+    if np.iscomplexobj(points):
+        raise InputError(f"{name}: expected real coordinates (world mm), got complex values")
     try:
         p = np.ascontiguousarray(points, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -291,6 +298,8 @@ def _check_vertices(vertices, faces: np.ndarray) -> np.ndarray:
 
 
 def _positive(name: str, value, *, allow_zero: bool = False) -> float:
+    if isinstance(value, bool):
+        raise SettingsError(f"{name}: got {value!r}, expected a number")
     try:
         x = float(value)
     except (TypeError, ValueError):
@@ -677,6 +686,8 @@ _DISTANCE_OPTIONS = ("cell_size", "margin", "leaf_size", "far_field")
 
 
 def _distance_options(options: dict | None) -> dict:
+    if options is not None and not isinstance(options, dict):
+        raise SettingsError(f"distance_options: expected a dict of SurfaceDistance settings, got {type(options).__name__}")
     options = dict(options or {})
     unknown = sorted(set(options) - set(_DISTANCE_OPTIONS))
     if unknown:
@@ -686,6 +697,8 @@ def _distance_options(options: dict | None) -> dict:
 
 def _as_distance(target, options) -> SurfaceDistance:
     if isinstance(target, SurfaceDistance):
+        if options:
+            raise SettingsError("distance_options: only used when target is a Surface, not a SurfaceDistance")
         return target
     if isinstance(target, Surface):
         return SurfaceDistance(target, **_distance_options(options))

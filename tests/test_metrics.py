@@ -541,3 +541,23 @@ def test_hausdorff_ignores_vertices_no_face_uses():
     stray = Surface(np.vstack([s.vertices, [[1000.0, 1000.0, 1000.0]]]), s.faces)
     e = surface_error(stray, s)
     assert e.max < 1e-9 and e.max == surface_error(s, s).max
+
+
+def test_wrong_argument_types_are_clear_errors():
+    # each raised TypeError or ValueError from numpy or Python, or was silently accepted
+    s = small_blob()
+    acc = SurfaceDistance(s, margin=1.0)
+    with pytest.raises(InputError, match="got a Surface; pass its faces"):
+        SurfaceMetric(s, acc)
+    with pytest.raises(InputError, match="faces: expected an .m, 3. array"):
+        SurfaceMetric("abc", acc)
+    with pytest.raises(SettingsError, match="rule: got \\['midpoints'\\]"):
+        SurfaceMetric(s.faces, acc, rule=["midpoints"])
+    with pytest.raises(SettingsError, match="distance_options: expected a dict"):
+        SurfaceMetric(s.faces, s, distance_options="x")
+    with pytest.raises(SettingsError, match="cell_size: got True"):
+        SurfaceDistance(s, cell_size=True)
+    with pytest.raises(SettingsError, match="only used when target is a Surface"):
+        surface_error(s, acc, distance_options={"cell_size": 5.0})
+    with pytest.raises(InputError, match="complex"):
+        acc.distance(np.zeros((2, 3), complex))
