@@ -13,9 +13,9 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
-from .errors import OutputExistsError
+from .errors import InputError, OutputExistsError
 
 
 def _umask() -> int:
@@ -53,20 +53,52 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def check_output(path: str | os.PathLike, *, protect: Iterable[str | os.PathLike] = (), what: str = "output") -> Path:
+    """``path`` as a Path, if it can be written: a real name (not ``.`` or ``..``), no
+    file where a parent folder must be, and neither one of the ``protect`` paths (the
+    command's inputs) nor inside or around one. Raises InputError otherwise."""
+    path = Path(path)
+    resolved = path.resolve()
+    if path.name in ("", ".", "..") or resolved == Path(resolved.anchor):
+        raise InputError(f"{what} {str(path)!r}: give a new name for it, not '.', '..' or a root")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise InputError(f"{what} {str(path)!r}: {str(parent)!r} is a file, not a folder; choose another path")
+            break
+    for other in protect:
+        o = Path(other).resolve()
+        if resolved == o or o.is_relative_to(resolved) or resolved.is_relative_to(o):
+            raise InputError(f"{what} {str(path)!r} is, holds or lies inside the input {str(other)!r}; "
+                             "write it somewhere else (--force never replaces an input)")
+    return path
+
+
+def check_new_output(path: str | os.PathLike, *, force: bool = False,
+                     protect: Iterable[str | os.PathLike] = (), what: str = "output") -> Path:
+    """:func:`check_output`, and an existing ``path`` is an OutputExistsError unless
+    ``force``: for commands to call before their work, not after it."""
+    path = check_output(path, protect=protect, what=what)
+    if path.exists() and not force:
+        raise OutputExistsError(
+            f"{what} {str(path)!r} already exists; choose another path or pass --force to replace it"
+        )
+    return path
+
+
 @contextlib.contextmanager
-def atomic_directory(path: str | os.PathLike, *, force: bool = False) -> Iterator[Path]:
+def atomic_directory(path: str | os.PathLike, *, force: bool = False,
+                     protect: Iterable[str | os.PathLike] = ()) -> Iterator[Path]:
     """Build a folder under a temporary name; move it to ``path`` only on success.
 
     Yields the temporary folder to write into. If the block raises (or is
     interrupted), the temporary folder is removed and ``path`` is untouched. An
     existing ``path`` is an :class:`OutputExistsError` unless ``force`` is true, in
-    which case it is replaced only after the new folder is complete.
+    which case it is replaced only after the new folder is complete. ``protect``:
+    the command's inputs, which ``path`` must not be, hold or lie inside
+    (:func:`check_output`).
     """
-    path = Path(path)
-    if path.exists() and not force:
-        raise OutputExistsError(
-            f"output {str(path)!r} already exists; choose another path or pass --force to replace it"
-        )
+    path = check_new_output(path, force=force, protect=protect)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial"))
     try:
@@ -76,7 +108,10 @@ def atomic_directory(path: str | os.PathLike, *, force: bool = False) -> Iterato
             old = path.with_name(f".{path.name}.old-{os.getpid()}")
             os.replace(path, old)
             os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
+            if old.is_dir() and not old.is_symlink():
+                shutil.rmtree(old, ignore_errors=True)
+            else:  # --force over a file: rmtree would leave it behind
+                old.unlink()
         else:
             os.replace(tmp, path)
     except BaseException:

@@ -33,7 +33,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ._io import atomic_write_json, atomic_write_text
+from ._io import atomic_write_json, atomic_write_text, check_new_output, check_output
 from ._version import __version__
 from .errors import InputError, SettingsError
 
@@ -230,12 +230,14 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
     from .optimizers import run as run_opt
     from .optimizers.fitness import DEFAULT_ALPHA, plain_fitness
     from .patient import load_patient
-    from .model.respiration import ModelSettings
+    from .model.respiration import ModelSettings, RespirationModel
     from .problem import OBJECTIVES, RespirationProblem, scalarization_for
 
-    output = Path(output)
+    output = check_output(output, protect=[bundle], what="-o")
     if output.suffix.lower() != ".json":
         raise InputError(f"-o {output}: the result file must end in .json")
+    if output.is_dir():
+        raise InputError(f"-o {output}: is a folder; give the name of a result file")
     for name, value, low in (("--runs", runs, 1), ("--budget", budget, 1), ("--workers", workers, 1)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise InputError(f"{name} must be a whole number >= {low}, got {value!r}")
@@ -266,6 +268,7 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
     states = list(states)
     if not states:
         raise InputError(f"states: none given; give one or more of {', '.join(patient.target_states)}, or None for all")
+    RespirationModel.check_patient(patient)
     for i, s in enumerate(states):
         patient.check_target_state(s)
         if s in states[:i]:
@@ -286,7 +289,7 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
         diffs = [k for k in header if old.get(k) != header[k]]
         if diffs:
             k = diffs[0]
-            what = {"bundle_manifest_sha256": "the bundle (its manifest differs)"}.get(k, k)
+            what = {"bundle_manifest_sha256": "bundle (its manifest differs)"}.get(k, k)
             raise InputError(f"--resume: the checkpoints in {ckpt_dir} were made with a different {what}: "
                              f"{old.get(k)!r} then, {header[k]!r} now; resume with the same options, or start afresh with --force")
     else:

@@ -33,7 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from . import patient as bundle
-from ._io import atomic_directory, atomic_write_json
+from ._io import atomic_directory, atomic_write_json, check_output
 from ._version import __version__
 from .errors import InputError, OutputExistsError, worker_died
 from .imaging import StateSource, labels_present, read_labels, scan_inputs
@@ -407,6 +407,8 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
     output = Path(output) if output is not None else Path(bundle.DEFAULT_BUNDLE)
     if output.exists() and not force:
         raise OutputExistsError(f"output {str(output)!r} already exists; choose another -o or pass --force to replace it")
+    protect = list(inputs) + ([labels] if labels is not None and Path(labels).exists() else [])
+    check_output(output, protect=protect, what="-o")
     label_map = load_label_map(labels)
     organs = _resolve_organs(organs, label_map)
     settings.check_tetrahedral_organs(o for o in organs if o in TETRAHEDRAL_ORGANS)
@@ -421,7 +423,7 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
     t_start = time.perf_counter()
     log.info("preparing %d state(s) (%s; reference %s), organs %s, label map %s",
              len(sources), ", ".join(names), reference, ", ".join(organs), label_map.name)
-    with atomic_directory(output, force=force) as staging:
+    with atomic_directory(output, force=force, protect=protect) as staging:
         readable = _split_4d(sources, staging)
         pool = (cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
                 if workers > 1 else _Inline())

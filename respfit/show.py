@@ -89,7 +89,7 @@ def show(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, bundle: 
          force: bool = False) -> tuple[str, list[Path]]:
     """Summary text, and into ``out_dir``: ``convergence.png`` and per state
     ``<state>/<organ>.ply`` error maps of the best run. Returns (text, files written)."""
-    from ._io import atomic_directory
+    from ._io import atomic_directory, check_new_output
     from .fit import read_result
     from .patient import load_patient
     from .problem import RespirationProblem
@@ -97,12 +97,14 @@ def show(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, bundle: 
 
     result = read_result(result_path)
     patient = load_patient(bundle or result["bundle"])
+    protect = [result_path, patient.path]
+    check_new_output(out_dir, force=force, protect=protect)
     if patient.manifest_sha256 != result["bundle_manifest_sha256"]:
         raise BundleError(f"bundle {patient.path} is not the one this result was fitted on (its manifest differs); "
                           "give the right bundle with --bundle")
     out_dir = Path(out_dir)
     written = []
-    with atomic_directory(out_dir, force=force) as tmp:
+    with atomic_directory(out_dir, force=force, protect=protect) as tmp:
         convergence_plot(result, tmp / "convergence.png")
         written.append(out_dir / "convergence.png")
         best_runs = {}

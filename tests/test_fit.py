@@ -210,3 +210,53 @@ def test_show_prints_a_summary_and_writes_plot_and_maps(adaptive_result, tmp_pat
     assert main(["show", str(tmp_path / "missing.json")]) == 2
     err = capsys.readouterr().err
     assert "already exists" in err and "missing.json: no such result file" in err
+
+
+def test_outputs_never_replace_inputs_and_are_checked_before_the_work(adaptive_result, toy_bundle, tmp_path,
+                                                                       capsys, monkeypatch):
+    # each of these once ran to the end and then replaced the bundle, the result or an
+    # input file (or crashed with a traceback after the whole fit)
+    monkeypatch.chdir(tmp_path)
+    path, _ = adaptive_result
+    b = str(toy_bundle.path)
+    manifest = (toy_bundle.path / "patient.json").read_bytes()
+    result = path.read_bytes()
+    (tmp_path / "afile").write_text("x")
+    cases = [
+        (["evaluate", b, "-o", b, "--force"], "is, holds or lies inside the input"),
+        (["evaluate", b, "-o", f"{b}/maps", "--force"], "is, holds or lies inside the input"),
+        (["show", str(path), "-o", str(path), "--force"], "is, holds or lies inside the input"),
+        (["show", str(path), "-o", b, "--force"], "is, holds or lies inside the input"),
+        (["fit", b, "--budget", "40", "-o", "r.json", "--csv", "r.json"], "is the result file (-o) itself"),
+        (["fit", b, "--budget", "40", "-o", "r.json", "--csv", "afile"], "--csv 'afile' already exists"),
+        (["fit", b, "--budget", "40", "-o", "r.json", "--csv", "afile/x.csv"], "'afile' is a file, not a folder"),
+        (["fit", b, "--budget", "40", "-o", "afile/r.json"], "'afile' is a file, not a folder"),
+        (["phantom", "-o", ".", "--force"], "not '.', '..' or a root"),
+    ]
+    for args, message in cases:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (args, err)
+    assert (toy_bundle.path / "patient.json").read_bytes() == manifest and path.read_bytes() == result
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # no result, checkpoints or CSV
+
+
+def test_force_over_a_file_leaves_no_hidden_copy(toy_bundle, tmp_path, capsys):
+    out = tmp_path / "maps"
+    out.write_text("an old file")
+    assert main(["evaluate", str(toy_bundle.path), "-o", str(out), "--force"]) == 0
+    assert out.is_dir() and sorted(p.name for p in tmp_path.iterdir()) == ["maps"]  # no .maps.old-PID
+
+
+def test_a_bundle_without_ribs_is_refused_before_any_checkpoint(toy_pair, tmp_path, monkeypatch):
+    from respfit.errors import BundleError
+    from respfit.prepare import PrepareSettings, prepare
+
+    bundle = prepare([toy_pair / "inhale.nii.gz", toy_pair / "exhale.nii.gz"], tmp_path / "liver-only",
+                     organs=["liver", "diaphragm"], workers=1,
+                     settings=PrepareSettings(tet_edge_mm={"liver": 15.0, "diaphragm": 8.0}))
+    out = tmp_path / "fits"
+    out.mkdir()
+    with pytest.raises(BundleError, match="no 'ribs' surface"):
+        fit(bundle.path, output=out / "r.json", budget=40)
+    assert not list(out.iterdir())

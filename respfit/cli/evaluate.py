@@ -48,13 +48,16 @@ def pick_state(patient, state: str | None) -> str:
 def run(args) -> int:
     from pathlib import Path
 
-    from .._io import atomic_directory, atomic_write_json
+    from .._io import atomic_directory, atomic_write_json, check_new_output
     from ..model.parameters import load_params
     from ..problem import OBJECTIVES, RespirationProblem
     from ..report import write_error_map
 
     patient = open_bundle(args)
     state = pick_state(patient, args.state)
+    out = Path(args.output) if args.output else Path(f"errors-{state}")
+    protect = [patient.path] + ([args.params] if args.params else [])
+    check_new_output(out, force=args.force, protect=protect)  # before the work
     problem = RespirationProblem(patient, state)
     if args.params is not None:
         params = load_params(args.params, space=problem.space)
@@ -69,10 +72,9 @@ def run(args) -> int:
     for organ in OBJECTIVES:
         r = report[organ]
         print(f"  {organ:<10} {r['rms_mm']:9.3f} {r['mean_mm']:9.3f} {r['hausdorff_mm']:13.3f}")
-    out = Path(args.output) if args.output else Path(f"errors-{state}")
     maps = problem.error_surfaces(params)
     vmax = max(float(d.max()) for _, d in maps.values())
-    with atomic_directory(out, force=args.force) as tmp:
+    with atomic_directory(out, force=args.force, protect=protect) as tmp:
         for organ, (surface, distances) in maps.items():
             write_error_map(tmp / f"{organ}.ply", surface, distances, vmax=vmax)
         atomic_write_json(tmp / "errors.json", {"bundle": str(patient.path), "state": state, "params": args.params,

@@ -52,6 +52,8 @@ def run(args) -> int:
     import os
     from pathlib import Path
 
+    from .._io import check_new_output
+    from ..errors import InputError
     from ..fit import DEFAULT_BUDGET, evaluations_from, fit, parse_settings, weights_from, write_csv
     from ..problem import OBJECTIVES
 
@@ -68,12 +70,19 @@ def run(args) -> int:
             print(f"random-search budget: {budget} evaluations, as the adaptive-ea result used")
     budget = DEFAULT_BUDGET if budget is None else budget
     workers = args.workers if args.workers is not None else max(1, min(os.cpu_count() or 1, 2))
-    output = Path(args.output) if args.output else Path(f"fit-{args.optimizer}.json")
+    output = Path(args.output) if args.output is not None else Path(f"fit-{args.optimizer}.json")
+    if args.csv is not None:  # checked before the fit, not after it
+        if Path(args.csv).resolve() == output.resolve():
+            raise InputError(f"--csv {args.csv}: is the result file (-o) itself; give the CSV another name")
+        protect = [patient.path] + ([args.weights_from] if args.weights_from else [])
+        csv_path = check_new_output(args.csv, force=args.force, protect=protect, what="--csv")
+        if csv_path.is_dir():
+            raise InputError(f"--csv {args.csv}: is a folder; give the name of a CSV file")
     result = fit(patient.path, optimizer=args.optimizer, states=states, runs=args.runs, seed=args.seed,
                  budget=budget, workers=workers, settings=settings, weights=weights, output=output,
                  resume=args.resume, force=args.force, model_settings={"membership": args.membership},
                  adaptive_rule=args.adaptive_weighting)
-    if args.csv:
+    if args.csv is not None:
         write_csv(args.csv, result)
     for state, s in result["summary"].items():
         print(f"{state}: {s['runs']} run(s), {s['mean_evaluations']:.0f} evaluations on average")

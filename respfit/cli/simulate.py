@@ -32,7 +32,7 @@ def run(args) -> int:
     import json
     import logging
 
-    from .._io import atomic_directory, atomic_write_json
+    from .._io import atomic_directory, atomic_write_json, check_new_output
     from ..model.parameters import DEFAULT_SPACE, ParameterSpace, load_params, save_params
     from ..model.respiration import RespirationModel
     from ..patient import write_surface
@@ -41,12 +41,14 @@ def run(args) -> int:
     space = ParameterSpace.from_file(args.ranges) if args.ranges else DEFAULT_SPACE
     params = load_params(args.params, space=space, within_ranges=bool(args.ranges))
     patient = open_bundle(args)
+    protect = [patient.path, args.params] + ([args.ranges] if args.ranges else [])
+    check_new_output(args.output, force=args.force, protect=protect)  # before the work
     options = {"membership": args.membership}
     if args.ramp_mm is not None:
         options["ramp_mm"] = args.ramp_mm
     model = RespirationModel.from_patient(patient, space=space, **options)
     sim = model.run(params)
-    with atomic_directory(args.output, force=args.force) as out:
+    with atomic_directory(args.output, force=args.force, protect=protect) as out:
         for organ, vertices in sim.surfaces.items():
             write_surface(out / f"{organ}.ply", model.surfaces[organ].with_vertices(vertices))
         save_params(out / "params.json", params, space=space)

@@ -262,6 +262,18 @@ class RespirationModel:
 
     # -- construction ----------------------------------------------------------
 
+    @staticmethod
+    def check_patient(patient, *, ribs_organ: str = "ribs") -> None:
+        """A BundleError unless the bundle has what the model needs: tetrahedra of
+        the liver and the diaphragm, and a rib surface (checked before any work)."""
+        if ribs_organ not in patient.organs:
+            raise BundleError(f"bundle {getattr(patient, 'path', '')}: no {ribs_organ!r} surface; the respiration "
+                              f"model fixes the diaphragm to the ribs (organs present: {', '.join(patient.organs)})")
+        missing = [o for o in ORGANS if o not in patient.tet_organs]
+        if missing:
+            raise BundleError(f"bundle {getattr(patient, 'path', '')}: no tetrahedra for {', '.join(missing)}; the "
+                              f"respiration model deforms liver and diaphragm (it has {', '.join(patient.tet_organs) or 'none'})")
+
     @classmethod
     def from_patient(cls, patient, *, space: ParameterSpace | None = None, ribs_organ: str = "ribs",
                      **settings) -> "RespirationModel":
@@ -271,9 +283,7 @@ class RespirationModel:
         :data:`SETTING_NAMES` (membership, ramp_mm, sweeps, spread_sweeps, ...)."""
         opts = ModelSettings.from_options(**settings)
         ref = patient.reference
-        if ribs_organ not in patient.organs:
-            raise BundleError(f"bundle {getattr(patient, 'path', '')}: no {ribs_organ!r} surface; the respiration "
-                              f"model fixes the diaphragm to the ribs (organs present: {', '.join(patient.organs)})")
+        cls.check_patient(patient, ribs_organ=ribs_organ)
         return cls(
             tetmeshes={o: patient.tetmesh(o) for o in ORGANS},
             surfaces={o: patient.surface(ref, o) for o in ORGANS},
