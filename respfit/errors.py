@@ -32,11 +32,3 @@ class WorkerError(RespfitError):
     """A worker process of a process pool died (killed, out of memory, or a script
     without a ``__main__`` guard)."""
 
-
-def worker_died(task: str) -> WorkerError:
-    """The error raised when a pool of ``task`` (e.g. "prepare") loses a worker."""
-    return WorkerError(
-        f"a worker process of {task} died; if you call respfit from a script with workers > 1, "
-        "put the calls under 'if __name__ == \"__main__\":' (worker processes import the script "
-        "again); otherwise it was killed or ran out of memory: retry with workers=1"
-    )

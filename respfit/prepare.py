@@ -35,7 +35,8 @@ import numpy as np
 from . import patient as bundle
 from ._io import atomic_directory, atomic_write_json, check_output
 from ._version import __version__
-from .errors import InputError, OutputExistsError, worker_died
+from ._workers import ignore_interrupts, stop_workers, worker_died
+from .errors import InputError, OutputExistsError
 from .imaging import StateSource, labels_present, read_labels, scan_inputs
 from .labelmaps import MESHED_ORGANS, LabelMap, load_label_map
 
@@ -425,14 +426,19 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
              len(sources), ", ".join(names), reference, ", ".join(organs), label_map.name)
     with atomic_directory(output, force=force, protect=protect) as staging:
         readable = _split_4d(sources, staging)
-        pool = (cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        pool = (cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=ignore_interrupts)
                 if workers > 1 else _Inline())
         try:
             state_reports, tet_reports = _run_jobs(pool, readable, label_map, organs, settings, staging, reference)
         except BaseException as exc:
-            # wait for the jobs already running: they write into the staging folder,
-            # which is removed on the way out (not waiting left it behind, half-written)
-            pool.shutdown(wait=True, cancel_futures=True)
+            # the jobs still running write into the staging folder, which is removed on the
+            # way out: wait for them (not waiting left it behind, half-written), or end them
+            # at once after an interruption
+            if isinstance(exc, KeyboardInterrupt):
+                stop_workers(pool)
+            else:
+                pool.shutdown(wait=True, cancel_futures=True)
             if isinstance(exc, BrokenProcessPool):
                 raise worker_died("prepare") from None
             raise

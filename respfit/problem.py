@@ -29,7 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError, SettingsError, worker_died
+from ._workers import ignore_interrupts, stop_workers, worker_died
+from .errors import InputError, SettingsError
 from .metrics import SurfaceMetric
 from .optimizers.fitness import DEFAULT_ALPHA, AdaptiveWeightedSum, WeightedSum, plain_fitness
 
@@ -189,6 +190,10 @@ class RespirationProblem:
             except BrokenProcessPool:
                 self._pool = None
                 raise worker_died("the fitting problem") from None
+            except KeyboardInterrupt:
+                pool, self._pool = self._pool, None
+                stop_workers(pool)
+                raise
         self.evaluations += len(X)
         return F
 
@@ -246,6 +251,7 @@ _WORKER_PROBLEM: RespirationProblem | None = None
 
 def _worker_init(spec: ProblemSpec) -> None:
     global _WORKER_PROBLEM
+    ignore_interrupts()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     _WORKER_PROBLEM = build_problem(spec)
 

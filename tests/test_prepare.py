@@ -5,6 +5,7 @@ from __future__ import annotations
 import gzip
 import json
 import multiprocessing
+import os
 import re
 import shutil
 import subprocess
@@ -546,3 +547,25 @@ def test_sibling_nii_is_not_read_instead_of_the_gz(tmp_path):
     source = scan_inputs([gz])[0]
     assert source.geometry.size == SMALL.size
     np.testing.assert_array_equal(read_labels(source), labels)
+
+
+@pytest.mark.parametrize("to_group", [False, True])
+def test_ctrl_c_ends_prepare_at_once_and_leaves_nothing(tmp_path, to_group):
+    # SIGINT to the main process alone once left it waiting for its workers forever;
+    # to the whole group (a terminal's Ctrl-C) every worker printed a traceback
+    import signal
+    import time
+
+    from respfit.phantom import make_phantom
+
+    make_phantom(tmp_path / "ph", case="A", scale=0.5)
+    cli = "import sys; from respfit.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen([sys.executable, "-c", cli, "prepare", "ph/inhale.nii.gz", "ph/exhale.nii.gz", "-o", "b"],
+                            cwd=tmp_path, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    time.sleep(2.0)  # the workers are meshing
+    if proc.poll() is None:
+        (os.killpg if to_group else os.kill)(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ph"]
