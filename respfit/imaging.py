@@ -203,6 +203,73 @@ def _check_pixel_type(path: Path, pixel_id: int, components: int) -> str:
     return type_name
 
 
+def _nifti_data_end(header: bytes) -> int | None:
+    """Byte length a NIfTI-1 or -2 file needs (vox_offset + the voxel data), from its
+    first 540 bytes; None if they are not a NIfTI header."""
+    import struct
+
+    for order in "<>":
+        size = struct.unpack(order + "i", header[:4])[0]
+        if size == 348 and len(header) >= 348:
+            dims = struct.unpack(order + "8h", header[40:56])
+            bitpix = struct.unpack(order + "h", header[72:74])[0]
+            offset = int(struct.unpack(order + "f", header[108:112])[0])
+        elif size == 540 and len(header) >= 540:
+            bitpix = struct.unpack(order + "h", header[14:16])[0]
+            dims = struct.unpack(order + "8q", header[16:80])
+            offset = struct.unpack(order + "q", header[168:176])[0]
+        else:
+            continue
+        n = dims[0]
+        if not 1 <= n <= 7 or bitpix <= 0 or any(d < 1 for d in dims[1:n + 1]):
+            return None
+        voxels = 1
+        for d in dims[1:n + 1]:
+            voxels *= d
+        return max(offset, size) + voxels * bitpix // 8
+    return None
+
+
+def _check_nifti_complete(path: Path) -> None:
+    """A truncated NIfTI is an error: SimpleITK reads the missing voxels as zeros.
+
+    A .nii.gz file records its uncompressed length (mod 2^32) in its last four bytes;
+    only when that disagrees with the header is the whole stream decompressed to decide
+    (a file of several gzip members records the last one's length only)."""
+    import gzip
+    import zlib
+
+    name = path.name.lower()
+    if name.endswith(".nii"):
+        with open(path, "rb") as f:
+            need = _nifti_data_end(f.read(540))
+        if need is not None and path.stat().st_size < need:
+            raise InputError(f"{path}: is truncated ({path.stat().st_size} bytes of the {need} its header needs); "
+                             "copy or export the file again")
+        return
+    if not name.endswith(".nii.gz"):
+        return
+    try:
+        with gzip.open(path, "rb") as f:
+            need = _nifti_data_end(f.read(540))
+        if need is None:
+            return
+        with open(path, "rb") as f:
+            f.seek(-4, os.SEEK_END)
+            recorded = int.from_bytes(f.read(4), "little")
+        if recorded == need % 2**32:
+            return
+        total = 0
+        with gzip.open(path, "rb") as f:
+            while chunk := f.read(1 << 22):
+                total += len(chunk)
+    except (OSError, EOFError, zlib.error) as exc:
+        raise InputError(f"{path}: is truncated or corrupt ({exc}); copy or export the file again") from None
+    if total < need:
+        raise InputError(f"{path}: is truncated ({total} bytes of voxel data and header, of the {need} its header "
+                         "needs); copy or export the file again")
+
+
 def scan_inputs(paths: Sequence[str | os.PathLike]) -> list[StateSource]:
     """Read the headers of the inputs; return one :class:`StateSource` per state.
 
@@ -233,6 +300,7 @@ def scan_inputs(paths: Sequence[str | os.PathLike]) -> list[StateSource]:
         if not os.access(path, os.R_OK):
             raise InputError(f"{path}: is not readable (permission denied)")
         reader = _reader_info(path)
+        _check_nifti_complete(path)
         type_name = _check_pixel_type(path, reader.GetPixelID(), reader.GetNumberOfComponents())
         dim = reader.GetDimension()
         digest = _sha256([path])

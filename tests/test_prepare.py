@@ -569,3 +569,20 @@ def test_ctrl_c_ends_prepare_at_once_and_leaves_nothing(tmp_path, to_group):
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ph"]
+
+
+@pytest.mark.parametrize("keep", [0.8, 0.3])
+def test_a_truncated_nifti_is_refused_not_read_as_zeros(toy_pair, tmp_path, keep):
+    # SimpleITK reads the missing tail of a truncated .nii.gz as zeros: a cut file once
+    # gave a bundle with a smaller diaphragm of another genus, and no warning
+    data = (toy_pair / "exhale.nii.gz").read_bytes()
+    cut = tmp_path / "exhale.nii.gz"
+    cut.write_bytes(data[: int(len(data) * keep)])
+    with pytest.raises(InputError, match="exhale.nii.gz: is truncated or corrupt"):
+        prepare([toy_pair / "inhale.nii.gz", cut], tmp_path / "b")
+    raw = tmp_path / "raw" / "exhale.nii"
+    raw.parent.mkdir()
+    raw.write_bytes(gzip.decompress(data)[:-1000])
+    with pytest.raises(InputError, match=r"exhale.nii: is truncated \(\d+ bytes of the \d+ its header needs\)"):
+        prepare([toy_pair / "inhale.nii.gz", raw], tmp_path / "b")
+    assert not (tmp_path / "b").exists()
