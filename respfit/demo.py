@@ -17,7 +17,8 @@ import os
 import time
 from pathlib import Path
 
-from .errors import OutputExistsError
+from ._io import check_output
+from .errors import InputError, OutputExistsError
 
 log = logging.getLogger("respfit.demo")
 
@@ -35,21 +36,31 @@ def demo(out_dir: str | os.PathLike = "respfit-demo", *, force: bool = False, wo
     from .prepare import prepare
     from .show import show
 
-    out = Path(out_dir)
+    out = check_output(out_dir, what="-o")
+    for name, value in (("--budget", budget), ("--workers", workers)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise InputError(f"{name} must be a whole number >= 1, got {value!r}")
     if out.exists():
         if not force:
             raise OutputExistsError(f"{out} already exists; choose another -o or pass --force to replace it")
         shutil.rmtree(out)
     workers = workers or max(1, min(os.cpu_count() or 1, 2))
     t0 = time.perf_counter()
-    log.info("1/4 phantom: case %s at scale %s -> %s", DEMO["case"], DEMO["scale"], out / "phantom")
-    make_phantom(out / "phantom", case=DEMO["case"], scale=DEMO["scale"], seed=DEMO["seed"])
-    log.info("2/4 prepare -> %s", out / "bundle")
-    prepare([out / "phantom" / "inhale.nii.gz", out / "phantom" / "exhale.nii.gz"], out / "bundle", workers=workers)
-    log.info("3/4 fit: adaptive-ea, %d evaluations, population %d", budget, DEMO["population_size"])
-    fit(out / "bundle", optimizer="adaptive-ea", budget=budget, seed=DEMO["seed"], workers=workers,
-        settings={"population_size": DEMO["population_size"]}, output=out / "fit.json")
-    log.info("4/4 show -> %s", out / "report")
-    text, written = show(out / "fit.json", out / "report")
+    try:
+        log.info("1/4 phantom: case %s at scale %s -> %s", DEMO["case"], DEMO["scale"], out / "phantom")
+        make_phantom(out / "phantom", case=DEMO["case"], scale=DEMO["scale"], seed=DEMO["seed"])
+        log.info("2/4 prepare -> %s", out / "bundle")
+        prepare([out / "phantom" / "inhale.nii.gz", out / "phantom" / "exhale.nii.gz"], out / "bundle",
+                workers=workers)
+        log.info("3/4 fit: adaptive-ea, %d evaluations, population %d", budget, DEMO["population_size"])
+        fit(out / "bundle", optimizer="adaptive-ea", budget=budget, seed=DEMO["seed"], workers=workers,
+            settings={"population_size": DEMO["population_size"]}, output=out / "fit.json")
+        log.info("4/4 show -> %s", out / "report")
+        text, written = show(out / "fit.json", out / "report")
+    except BaseException:
+        # a failed or interrupted demo leaves nothing (its folder would block the next run);
+        # the steps have cleaned up their own workers and staging folders by now
+        shutil.rmtree(out, ignore_errors=True)
+        raise
     text += f"\n\ndemo finished in {time.perf_counter() - t0:.0f} s; everything is in {out}/"
     return text, [out / "fit.json", *written]

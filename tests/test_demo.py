@@ -26,3 +26,16 @@ def test_demo_runs_the_pipeline_end_to_end(tmp_path, capsys):
     assert (out / "report" / "convergence.png").is_file()
     assert (out / "report" / "exhale" / "liver.ply").is_file()
     assert main(["demo", "-o", str(out)]) == 2  # exists: refused without --force
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--budget", "0"], "--budget must be a whole number >= 1, got 0"),
+    (["--workers", "0"], "--workers must be a whole number >= 1, got 0"),
+])
+def test_bad_demo_arguments_are_refused_before_any_work(tmp_path, capsys, args, message):
+    # --budget 0 once ran phantom and prepare, then failed, leaving a folder that
+    # blocked the next demo; --workers 0 was taken as the default
+    out = tmp_path / "demo"
+    assert main(["demo", "-o", str(out), *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
