@@ -98,7 +98,10 @@ def weights_from(path: str | os.PathLike, state: str | None = None) -> tuple[flo
     """The evolved weights of an adaptive-ea result file (for ``state``, or its only
     state): the mean over its runs of each run's final weights."""
     runs = _adaptive_runs(path, state)
-    w = np.mean([r["weights_final"] for r in runs], axis=0)
+    finals = [r.get("weights_final") for r in runs]
+    if not all(isinstance(w, list) and len(w) == 2 for w in finals):
+        raise InputError(f"{path}: a run lacks its two final weights ('weights_final'); give a complete adaptive-ea result")
+    w = np.mean(finals, axis=0)
     return float(w[0]), float(w[1])
 
 
@@ -115,6 +118,8 @@ def _adaptive_runs(path, state):
         raise InputError(f"--weights-from {path}: is a {data['optimizer']['name']} result; the evolved weights "
                          "come from an adaptive-ea result")
     runs = [r for r in data["runs"] if state is None or r["state"] == state]
+    if not data["runs"]:
+        raise InputError(f"--weights-from {path}: has no runs; give a completed adaptive-ea result")
     if not runs:
         states = sorted({r["state"] for r in data["runs"]})
         raise InputError(f"--weights-from {path}: has no run of state {state!r}; it has {', '.join(states)}")
@@ -124,14 +129,28 @@ def _adaptive_runs(path, state):
 def read_result(path: str | os.PathLike) -> dict:
     """A result file written by :func:`fit` (validated)."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give a result file written by 'respfit fit' (fit-*.json)")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise InputError(f"{path}: no such result file") from None
+        hint = ""
+        if checkpoint_dir(path).is_dir():
+            hint = f"; {checkpoint_dir(path)} holds an interrupted fit: finish it with 'respfit fit ... -o {path} --resume'"
+        raise InputError(f"{path}: no such result file{hint}") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read it ({exc.strerror})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: is not a respfit result ({exc})") from None
     if not isinstance(data, dict) or data.get("format") != RESULT_FORMAT:
         raise InputError(f"{path}: is not a respfit fit result (format {data.get('format') if isinstance(data, dict) else None!r})")
+    runs = data.get("runs")
+    required = ("state", "run", "seed", "best_fitness", "history")
+    if not isinstance(runs, list) or not all(isinstance(r, dict) and all(k in r for k in required) for r in runs) \
+            or not isinstance(data.get("bundle"), str) or not isinstance(data.get("optimizer"), dict) \
+            or "name" not in data["optimizer"]:
+        raise InputError(f"{path}: is an incomplete respfit result (its runs need {', '.join(required)}, and it "
+                         "needs 'bundle' and 'optimizer'); fit again")
     return data
 
 

@@ -131,8 +131,10 @@ class PrepareSettings:
             raise InputError(f"rib target vertices must be between 100 and 400000, got {self.rib_target_vertices}")
         if self.sigma_voxels < 0 or self.taubin_steps < 0:
             raise InputError("anti-aliasing sigma and Taubin steps must not be negative")
-        if self.diaphragm_thickness_mm <= 0:
-            raise InputError(f"diaphragm thickness must be positive, got {self.diaphragm_thickness_mm} mm")
+        if not 0 < self.diaphragm_thickness_mm <= 50:  # also refuses NaN
+            raise InputError(f"--diaphragm-thickness must be above 0 and at most 50 mm, got {self.diaphragm_thickness_mm}")
+        if not 0 <= self.diaphragm_max_gap_mm <= 200:
+            raise InputError(f"diaphragm max gap must be 0 to 200 mm, got {self.diaphragm_max_gap_mm}")
         eps = self.tet_epsilon if isinstance(self.tet_epsilon, dict) else {"every organ": self.tet_epsilon}
         for organ, value in eps.items():
             if not 1e-4 <= float(value) <= 5e-2:

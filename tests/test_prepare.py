@@ -562,9 +562,12 @@ def test_ctrl_c_ends_prepare_at_once_and_leaves_nothing(tmp_path, to_group):
     cli = "import sys; from respfit.cli import main; sys.exit(main(sys.argv[1:]))"
     proc = subprocess.Popen([sys.executable, "-c", cli, "prepare", "ph/inhale.nii.gz", "ph/exhale.nii.gz", "-o", "b"],
                             cwd=tmp_path, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    time.sleep(2.0)  # the workers are meshing
-    if proc.poll() is None:
-        (os.killpg if to_group else os.kill)(proc.pid, signal.SIGINT)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".b.*.partial")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)  # until the staging folder exists: the workers are starting
+    time.sleep(0.5)  # now they are meshing
+    assert proc.poll() is None, "prepare ended before it could be interrupted"
+    (os.killpg if to_group else os.kill)(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err, err

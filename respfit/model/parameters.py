@@ -316,7 +316,7 @@ def load_params(path: str | os.PathLike, *, space: ParameterSpace | None = None,
         doc = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise InputError(f"parameter file {str(path)!r}: cannot read it ({exc.strerror})") from None
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"parameter file {str(path)!r}: not valid JSON ({exc})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("parameters"), dict):
         raise InputError(f"parameter file {str(path)!r}: expected a JSON object with a 'parameters' mapping "
@@ -335,6 +335,9 @@ def load_params(path: str | os.PathLike, *, space: ParameterSpace | None = None,
             values[name] = entry["value"]
         else:
             values[name] = entry
+        v = values[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise InputError(f"parameter file {str(path)!r}: {name} is {v!r}; expected a number")
     try:
         p = space.from_dict(values)
         return space.validate(p, within_ranges=within_ranges)
