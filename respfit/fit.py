@@ -303,6 +303,9 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
     header_file = ckpt_dir / "header.json"
     if resume:
         if not header_file.is_file():
+            if output.exists():
+                raise InputError(f"--resume: {output} is a finished fit (it has no checkpoints left); "
+                                 "start a new one with another -o, or replace it with --force")
             raise InputError(f"--resume: no checkpoints for {output} (expected {header_file}); start the fit without --resume")
         old = json.loads(header_file.read_text())
         diffs = [k for k in header if old.get(k) != header[k]]

@@ -82,13 +82,16 @@ class ImageGeometry:
         return float(np.prod(self.spacing))
 
     def difference(self, other: "ImageGeometry", *, tol: float = 1e-4) -> str | None:
-        """A description of how ``other`` differs (size, spacing, origin or direction), or None."""
+        """How ``other`` differs (size, spacing, origin or direction): "its NAME is
+        (other's), not (this one's)", or None."""
         if self.size != other.size:
-            return f"size {self.size} vs {other.size}"
+            return f"its size is {tuple(other.size)}, not {tuple(self.size)}"
         for name in ("spacing", "origin", "direction"):
             a, b = np.asarray(getattr(self, name)), np.asarray(getattr(other, name))
             if not np.allclose(a, b, rtol=0, atol=tol * max(1.0, float(np.abs(a).max()))):
-                return f"{name} {tuple(np.round(a, 6))} vs {tuple(np.round(b, 6))}"
+                def show(x):
+                    return "(" + ", ".join(f"{float(v):g}" for v in np.round(x, 6)) + ")"
+                return f"its {name} is {show(b)}, not {show(a)}"
         return None
 
     def to_json(self) -> dict:

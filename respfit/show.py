@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 
 
-from .errors import BundleError
+from .errors import BundleError, InputError
 from .model.parameters import PARAMETERS
 from .problem import OBJECTIVES
 
@@ -96,6 +96,8 @@ def show(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, bundle: 
     from .report import write_error_map
 
     result = read_result(result_path)
+    if not result["runs"]:
+        raise InputError(f"{result_path}: has no runs to show (the fit ended before its first run finished)")
     patient = load_patient(bundle or result["bundle"])
     protect = [result_path, patient.path]
     check_new_output(out_dir, force=force, protect=protect)

@@ -32,6 +32,7 @@ def run(args) -> int:
     import json
     import logging
 
+    from ..errors import InputError
     from .._io import atomic_directory, atomic_write_json, check_new_output
     from ..model.parameters import DEFAULT_SPACE, ParameterSpace, load_params, save_params
     from ..model.respiration import RespirationModel
@@ -45,6 +46,8 @@ def run(args) -> int:
     check_new_output(args.output, force=args.force, protect=protect)  # before the work
     options = {"membership": args.membership}
     if args.ramp_mm is not None:
+        if args.membership != "smooth":
+            raise InputError("--ramp-mm sets the smooth membership's ramp; add --membership smooth, or leave it out")
         options["ramp_mm"] = args.ramp_mm
     model = RespirationModel.from_patient(patient, space=space, **options)
     sim = model.run(params)
