@@ -24,14 +24,17 @@ def ignore_interrupts() -> None:
 
 
 def stop_workers(pool) -> None:
-    """After an interruption: end this process's worker processes now (they ignore
-    SIGINT, and waiting for their running jobs could take long or, with the main
-    thread interrupted inside the pool, forever), then shut the pool down."""
-    import multiprocessing
-
-    children = multiprocessing.active_children()
-    for child in children:
-        child.terminate()
-    for child in children:
-        child.join(timeout=30)
+    """After an interruption: end ``pool``'s worker processes now (they ignore SIGINT,
+    and waiting for their running jobs could take long or, with the main thread
+    interrupted inside the pool, forever), then shut the pool down. Only the pool's
+    own processes are ended, never other children of the caller."""
+    terminate = getattr(pool, "terminate_workers", None)  # Python 3.14+
+    if terminate is not None:
+        terminate()
+    else:
+        processes = list((getattr(pool, "_processes", None) or {}).values())
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join(timeout=30)
     pool.shutdown(wait=True, cancel_futures=True)
