@@ -33,7 +33,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ._io import atomic_write_json, atomic_write_text, check_new_output, check_output
+from ._io import atomic_write_json, atomic_write_text, check_output
 from ._version import __version__
 from .errors import InputError, SettingsError
 
