@@ -187,6 +187,9 @@ def test_coarsening_removes_liver_nodes_and_keeps_the_volume(toy_bundle):
     assert len(coarse.nodes) < 0.9 * len(plain.nodes)
     assert (coarse.signed_volumes > 0).all()
     assert coarse.signed_volumes.sum() == pytest.approx(surface.volume, rel=0.03)
+    # the edge length reaches fTetWild (a commented-out argument once left it at its default)
+    fine = tetrahedralize(surface, edge_length_mm=8.0, epsilon=5e-3)
+    assert len(fine.nodes) > 1.5 * len(plain.nodes)
 
 
 def test_bundle_validation_catches_damage(toy_bundle, tmp_path):

@@ -56,8 +56,9 @@ def tetrahedralize(surface: Surface, *, edge_length_mm: float, epsilon: float = 
     import pytetwild
 
     with _private_cwd():
+        # writable copies: nanobind refuses the surface's read-only arrays
         nodes, tets = pytetwild.tetrahedralize(
-            np.array(surface.vertices), surface.faces.astype(np.int32),  # writable copies: nanobind needs them edge_length_abs=float(edge_length_mm),
+            np.array(surface.vertices), surface.faces.astype(np.int32), edge_length_abs=float(edge_length_mm),
             epsilon=float(epsilon), stop_energy=float(stop_energy), coarsen=bool(coarsen), num_threads=int(threads),
             vtk_ordering=True, quiet=True)
     tets = np.asarray(tets, dtype=np.int64)
