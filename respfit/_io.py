@@ -78,12 +78,12 @@ def check_new_output(path: str | os.PathLike, *, force: bool = False,
                      protect: Iterable[str | os.PathLike] = (), what: str = "output") -> Path:
     """:func:`check_output`, and an existing ``path`` is an OutputExistsError unless
     ``force``: for commands to call before their work, not after it."""
-    path = check_output(path, protect=protect, what=what)
+    path = Path(path)
     if path.exists() and not force:
         raise OutputExistsError(
             f"{what} {str(path)!r} already exists; choose another path or pass --force to replace it"
         )
-    return path
+    return check_output(path, protect=protect, what=what)
 
 
 @contextlib.contextmanager

@@ -642,14 +642,7 @@ class SurfaceMetric:
     def __init__(self, faces, target, *, rule: str = DEFAULT_RULE,
                  subdivisions: int = 1, distance_options: dict | None = None):
         self.quadrature = Quadrature(faces, rule=rule, subdivisions=subdivisions)
-        if isinstance(target, SurfaceDistance):
-            if distance_options:
-                raise SettingsError("distance_options: only used when target is a Surface, not a SurfaceDistance")
-            self.distance = target
-        elif isinstance(target, Surface):
-            self.distance = SurfaceDistance(target, **_distance_options(distance_options))
-        else:
-            raise InputError(f"target: expected a Surface or a SurfaceDistance, got {type(target).__name__}")
+        self.distance = _as_distance(target, distance_options)
 
     def _moments(self, vertices, with_vertices: bool):
         q = self.quadrature

@@ -20,6 +20,7 @@ consistent with the surface). All geometry is in world millimetres (LPS).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -82,28 +83,24 @@ def _drop_ply_timestamp(path: Path) -> None:
         path.write_bytes(header + data[end:])
 
 
-class _Readable:
+@contextlib.contextmanager
+def _readable(path):
     """Turns any failure to read a bundle file into a BundleError naming it: meshio
     calls sys.exit on some damaged files, numpy and zipfile raise their own errors."""
-
-    def __init__(self, path):
-        self.path = path
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, kind, exc, tb):
-        if kind is None or issubclass(kind, (BundleError, KeyboardInterrupt)):
-            return False
-        detail = f"exit status {exc.code}" if isinstance(exc, SystemExit) else f"{kind.__name__}: {exc}"
-        raise BundleError(f"{self.path}: cannot be read ({detail}); the bundle is damaged, "
+    try:
+        yield
+    except (BundleError, KeyboardInterrupt):
+        raise
+    except BaseException as exc:  # noqa: BLE001 - SystemExit from meshio included
+        detail = f"exit status {exc.code}" if isinstance(exc, SystemExit) else f"{type(exc).__name__}: {exc}"
+        raise BundleError(f"{path}: cannot be read ({detail}); the bundle is damaged, "
                           "prepare it again with 'respfit prepare'") from None
 
 
 def read_surface(path: str | os.PathLike) -> Surface:
     import meshio
 
-    with _Readable(path):
+    with _readable(path):
         mesh = meshio.read(str(path), file_format="ply")
         return Surface(mesh.points, mesh.cells_dict["triangle"])
 
@@ -119,7 +116,7 @@ def write_tetmesh(path: str | os.PathLike, mesh: TetMesh) -> None:
 def read_tetmesh(path: str | os.PathLike) -> TetMesh:
     import meshio
 
-    with _Readable(path):
+    with _readable(path):
         mesh = meshio.read(str(path), file_format="vtu")
         return TetMesh(mesh.points, mesh.cells_dict["tetra"])
 
@@ -131,7 +128,7 @@ def write_embedding(path: str | os.PathLike, embedding: Embedding) -> None:
 
 
 def read_embedding(path: str | os.PathLike) -> Embedding:
-    with _Readable(path), np.load(path) as data:
+    with _readable(path), np.load(path) as data:
         return Embedding(data["tet"], data["bary"])
 
 

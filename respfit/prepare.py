@@ -33,10 +33,10 @@ from typing import Sequence
 import numpy as np
 
 from . import patient as bundle
-from ._io import atomic_directory, atomic_write_json, check_output
+from ._io import atomic_directory, atomic_write_json, check_new_output
 from ._version import __version__
 from ._workers import ignore_interrupts, stop_workers, worker_died
-from .errors import InputError, OutputExistsError
+from .errors import InputError
 from .imaging import StateSource, labels_present, read_labels, scan_inputs
 from .labelmaps import MESHED_ORGANS, LabelMap, load_label_map
 
@@ -408,10 +408,8 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
         raise InputError(f"settings: expected a PrepareSettings, got {type(settings).__name__}")
     settings = (settings or PrepareSettings()).validate()
     output = Path(output) if output is not None else Path(bundle.DEFAULT_BUNDLE)
-    if output.exists() and not force:
-        raise OutputExistsError(f"output {str(output)!r} already exists; choose another -o or pass --force to replace it")
     protect = list(inputs) + ([labels] if labels is not None and Path(labels).exists() else [])
-    check_output(output, protect=protect, what="-o")
+    check_new_output(output, force=force, protect=protect, what="-o")  # before any reading
     label_map = load_label_map(labels)
     organs = _resolve_organs(organs, label_map)
     settings.check_tetrahedral_organs(o for o in organs if o in TETRAHEDRAL_ORGANS)
