@@ -272,9 +272,7 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
                          f"({', '.join(OBJECTIVES)})")
     if progress is not None and not callable(progress):
         raise InputError(f"progress: expected a function taking one line of text, got {type(progress).__name__}")
-    if model_settings is not None and not isinstance(model_settings, dict):
-        raise InputError(f"model_settings: expected a dict of model settings, got {type(model_settings).__name__}")
-    ModelSettings.from_options(**(model_settings or {}))
+    ModelSettings.from_mapping(model_settings)
     opt_cls = get_optimizer_class(optimizer)
     full_settings = get_optimizer(optimizer, **settings).validated_settings()  # checked before any work
     patient = load_patient(bundle)

@@ -33,6 +33,7 @@ from ._workers import ignore_interrupts, stop_workers, worker_died
 from .errors import InputError, SettingsError
 from .metrics import SurfaceMetric
 from .optimizers.fitness import DEFAULT_ALPHA, AdaptiveWeightedSum, WeightedSum, plain_fitness
+from .patient import Patient
 
 #: Column order of the objective rows (METHOD.md section 5: E_diaph, E_liver).
 OBJECTIVES = ("diaphragm", "liver")
@@ -94,14 +95,11 @@ class RespirationProblem:
     def __init__(self, patient, state: str, *, scalarization=None, workers: int = 1,
                  model_settings: dict | None = None, ranges: dict | None = None, metric_rule: str | None = None):
         from .model.parameters import DEFAULT_SPACE, ParameterSpace
-        from .model.respiration import RespirationModel
-
-        from .patient import Patient
+        from .model.respiration import ModelSettings, RespirationModel
 
         if not isinstance(patient, Patient):
             raise InputError(f"patient: expected a loaded bundle (respfit.load_patient(path)), got {type(patient).__name__}")
-        if model_settings is not None and not isinstance(model_settings, dict):
-            raise InputError(f"model_settings: expected a dict of model settings, got {type(model_settings).__name__}")
+        ModelSettings.from_mapping(model_settings)
         patient.check_target_state(state)
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise InputError(f"workers: expected a whole number >= 1, got {workers!r}")

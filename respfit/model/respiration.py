@@ -92,6 +92,14 @@ class ModelSettings:
         object.__setattr__(self, "ramp_mm", float(r))
 
     @classmethod
+    def from_mapping(cls, options: dict | None) -> "ModelSettings":
+        """From a dict of options (None: the defaults), as fit() and the fitting problem
+        take them; anything but a dict is an InputError."""
+        if options is not None and not isinstance(options, dict):
+            raise InputError(f"model_settings: expected a dict of model settings, got {type(options).__name__}")
+        return cls.from_options(**(options or {}))
+
+    @classmethod
     def from_options(cls, **options) -> "ModelSettings":
         """From keyword options (names in :data:`SETTING_NAMES`); an unknown name is an
         error that lists the valid ones."""
