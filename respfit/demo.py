@@ -17,8 +17,9 @@ import os
 import time
 from pathlib import Path
 
+from ._checks import whole_number
 from ._io import check_output
-from .errors import InputError, OutputExistsError
+from .errors import OutputExistsError
 
 log = logging.getLogger("respfit.demo")
 
@@ -38,8 +39,8 @@ def demo(out_dir: str | os.PathLike = "respfit-demo", *, force: bool = False, wo
 
     out = check_output(out_dir, what="-o")
     for name, value in (("--budget", budget), ("--workers", workers)):
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-            raise InputError(f"{name} must be a whole number >= 1, got {value!r}")
+        if value is not None:
+            whole_number(name, value)
     if out.exists():
         if not force:
             raise OutputExistsError(f"{out} already exists; choose another -o or pass --force to replace it")

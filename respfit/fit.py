@@ -33,6 +33,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ._checks import whole_number
 from ._io import atomic_write_json, atomic_write_text, check_output
 from ._version import __version__
 from .errors import InputError, SettingsError
@@ -257,11 +258,9 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
         raise InputError(f"-o {output}: the result file must end in .json")
     if output.is_dir():
         raise InputError(f"-o {output}: is a folder; give the name of a result file")
-    for name, value, low in (("--runs", runs, 1), ("--budget", budget, 1), ("--workers", workers, 1)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise InputError(f"{name} must be a whole number >= {low}, got {value!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InputError(f"--seed must be a whole number >= 0, got {seed!r}")
+    for name, value in (("--runs", runs), ("--budget", budget), ("--workers", workers)):
+        whole_number(name, value)
+    whole_number("--seed", seed, low=0)
     settings = dict(settings or {})
     # every argument is checked before anything is written (a refused call must not
     # leave checkpoints that block the corrected one)

@@ -33,6 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from . import patient as bundle
+from ._checks import whole_number
 from ._io import atomic_directory, atomic_write_json, check_new_output
 from ._version import __version__
 from ._workers import ignore_interrupts, stop_workers, worker_died
@@ -402,8 +403,8 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
         inputs = [inputs]  # one file (a single state, or a 4D series)
     if isinstance(organs, str):
         organs = [o.strip() for o in organs.split(",")]
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise InputError(f"--workers must be a whole number >= 1, got {workers!r}")
+    if workers is not None:
+        whole_number("--workers", workers)
     if settings is not None and not isinstance(settings, PrepareSettings):
         raise InputError(f"settings: expected a PrepareSettings, got {type(settings).__name__}")
     settings = (settings or PrepareSettings()).validate()

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._checks import whole_number
 from ._workers import ignore_interrupts, stop_workers, worker_died
 from .errors import InputError, SettingsError
 from .metrics import SurfaceMetric
@@ -101,8 +102,7 @@ class RespirationProblem:
             raise InputError(f"patient: expected a loaded bundle (respfit.load_patient(path)), got {type(patient).__name__}")
         ModelSettings.from_mapping(model_settings)
         patient.check_target_state(state)
-        if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
-            raise InputError(f"workers: expected a whole number >= 1, got {workers!r}")
+        whole_number("workers", workers)
         self.patient = patient
         self.state = state
         self.spec = ProblemSpec(str(patient.path), state, dict(model_settings or {}),
