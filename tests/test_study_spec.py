@@ -83,7 +83,7 @@ def test_a_bad_file_is_one_error_naming_the_file_and_key(tmp_path, edit, key):
 
 def test_unknown_keys_list_the_valid_ones(tmp_path):
     with pytest.raises(InputError, match=r"quick.toml: optimizers\[0\].setings: unknown key \(did you mean "
-                                         r"'settings'\?\); valid keys are: name, settings, budget"):
+                                         r"'settings'\?\); valid keys are: name, label, settings, budget"):
         load_study(write(tmp_path, GOOD.replace("settings = {", "setings = {")))
     with pytest.raises(InputError, match="quick.toml: optimizers\\[0\\].settings.sigma: adaptive-ea has no setting "
                                          "'sigma'.*its settings are: population_size, "):
@@ -188,3 +188,39 @@ def test_a_refused_cluster_option_writes_nothing(tmp_path):
     with pytest.raises(InputError, match="--workers: only for the local cluster"):
         run_study(PIPELINES / "quick.toml", out, scheduler="tcp://127.0.0.1:1", workers=2)
     assert not out.exists()
+
+
+LABELLED = GOOD.replace('[[optimizers]]\nname = "random-search"\n',
+                        '[[optimizers]]\nname = "adaptive-ea"\nlabel = "ea-rank"\n'
+                        'settings = { population_size = 10, stress_reference = "rank" }\n'
+                        '[[optimizers]]\nname = "random-search"\n')
+
+
+def test_one_optimiser_declared_twice_under_two_labels_is_two_methods(tmp_path):
+    spec = load_study(write(tmp_path, LABELLED + '[fairness]\nreference = "ea-rank"\n'))
+    ea, rank, rs, nm = spec.optimizers
+    assert (ea.label, rank.label, rank.name) == ("adaptive-ea", "ea-rank", "adaptive-ea")
+    assert rank.settings["stress_reference"] == "rank" and "stress_reference" not in ea.settings
+    assert spec.reference == "ea-rank" and spec.optimizer("ea-rank") is rank
+    tasks = plan_runs(spec, spec.patients[0], ["exhale"], tmp_path / "b", tmp_path / "s")
+    ids = [t.run_id for t in tasks]
+    assert len(set(ids)) == len(ids) and run_id("A", "exhale", "ea-rank", 1) in ids
+    # the fairness runs pair with the reference method's runs, named by its label
+    assert {t.reference for t in tasks if t.optimizer is rs} == {run_id("A", "exhale", "ea-rank", s) for s in (0, 1)}
+    # a label is recorded in the spec only when given: a study without labels keeps its digest
+    assert "label" in rank.to_dict() and "label" not in ea.to_dict()
+    assert load_study(write(tmp_path, GOOD)).digest() == load_study(write(tmp_path, GOOD)).digest()
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t.replace('label = "ea-rank"\n', ''), r"optimizers\[1\].name: 'adaptive-ea' is declared twice "
+                                                      r"\(optimizers\[0\] too\); give each declaration"),
+    (lambda t: t.replace('label = "ea-rank"', 'label = "adaptive-ea"'), r"optimizers\[1\].label: 'adaptive-ea' is "
+                                                                         "declared twice"),
+    (lambda t: t.replace('label = "ea-rank"', 'label = "ea__rank"'), r"optimizers\[1\].label: 'ea__rank': use "
+                                                                      "letters"),
+    (lambda t: t.replace('label = "ea-rank"', 'label = 3'), r"optimizers\[1\].label: expected a non-empty string"),
+])
+def test_a_bad_label_is_one_error_naming_it(tmp_path, edit, message):
+    with pytest.raises(InputError, match="quick.toml: " + message):
+        load_study(write(tmp_path, edit(LABELLED)))

@@ -223,21 +223,24 @@ def patient_summary(study: Study) -> dict:
 
 
 def adaptive_methods(study: Study) -> list:
-    """The study's methods whose optimiser class declares ``adaptive_fitness``
-    (from the registry; for an optimiser not installed here, from the capabilities
-    recorded in its run file)."""
+    """The study's methods (labels) whose optimiser class declares ``adaptive_fitness``.
+    A method's optimiser is the one its run files record (a label may differ from the
+    registered name); its class comes from the registry, or for an optimiser not
+    installed here from the capabilities recorded in its run file."""
     from ..optimizers import get_optimizer_class
 
     out = []
     for method in study.methods:
+        run = next(r for r in study.runs if r.optimizer == method)
+        recorded = study.record(run)["_result"].get("optimizer", {})
         try:
-            adaptive = bool(get_optimizer_class(method).adaptive_fitness)
+            adaptive = bool(get_optimizer_class(recorded.get("name", method)).adaptive_fitness)
         except RespfitError:
-            run = next(r for r in study.runs if r.optimizer == method)
-            caps = study.record(run)["_result"].get("optimizer", {}).get("capabilities") or {}
+            caps = recorded.get("capabilities") or {}
             if "adaptive_fitness" not in caps:
-                raise InputError(f"optimizer {method!r} of {run.result} is not installed here and its run file "
-                                 "does not record its capabilities; install it to report this study") from None
+                raise InputError(f"optimizer {recorded.get('name', method)!r} of {run.result} is not installed here "
+                                 "and its run file does not record its capabilities; install it to report this "
+                                 "study") from None
             adaptive = bool(caps["adaptive_fitness"])
         if adaptive:
             out.append(method)

@@ -19,7 +19,8 @@ __all__ = ["RunTask", "run_terms", "paired_seed", "plan_runs", "run_id"]
 
 
 def run_id(patient: str, state: str, optimizer: str, seed: int) -> str:
-    """``<patient>__<state>__<optimizer>__s<seed>``: the run's file name in DIR/runs/."""
+    """``<patient>__<state>__<optimizer>__s<seed>``: the run's file name in DIR/runs/
+    (``optimizer``: the method's label)."""
     return f"{patient}__{state}__{optimizer}__s{seed}"
 
 
@@ -69,8 +70,8 @@ def plan_runs(spec: StudySpec, patient: PatientSpec, states, bundle: Path, study
                 ref = None
                 if opt.needs_reference:
                     ref_opt = spec.optimizer(spec.reference)
-                    ref = run_id(patient.name, state, ref_opt.name, paired_seed(spec, opt, seed))
-                tasks.append(RunTask(run_id=run_id(patient.name, state, opt.name, seed), patient=patient.name,
+                    ref = run_id(patient.name, state, ref_opt.label, paired_seed(spec, opt, seed))
+                tasks.append(RunTask(run_id=run_id(patient.name, state, opt.label, seed), patient=patient.name,
                                      state=state, optimizer=opt, seed=seed, bundle=Path(bundle),
                                      study_dir=Path(study_dir), model=dict(spec.model), reference=ref))
     return tasks
@@ -86,7 +87,7 @@ def run_terms(optimizer: OptimizerSpec, reference_run: dict | None) -> tuple[dic
     if not optimizer.needs_reference:
         return None, optimizer.budget
     if reference_run is None:
-        raise ValueError(f"{optimizer.name}: a fairness run needs its reference run's record")
+        raise ValueError(f"{optimizer.label}: a fairness run needs its reference run's record")
     from ..fairness import fair_terms as terms_of
     from ..optimizers import get_optimizer_class
 

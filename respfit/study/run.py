@@ -199,7 +199,7 @@ def _record(spec: StudySpec, directory: Path, tasks, extra: dict) -> None:
     atomic_write_json(directory / STUDY_FILE, {
         "format": STUDY_FORMAT, "respfit_version": __version__, "study_file": str(spec.source),
         "study_file_text": spec.source.read_text(encoding="utf-8"), "spec": spec.to_dict(),
-        "deterministic_optimizers": [o.name for o in spec.optimizers if o.deterministic],
+        "deterministic_optimizers": [o.label for o in spec.optimizers if o.deterministic],
         "runs": [t.run_id for t in tasks], **extra})
 
 
@@ -267,7 +267,7 @@ def run_study(study: str | os.PathLike | StudySpec, output: str | os.PathLike | 
         log.info("%s: %d of %d planned runs finished before; kept", directory, len(finished), planned)
     for o in spec.optimizers:
         if o.deterministic:
-            log.info("%s is deterministic: one run per problem (seed %d), not one per seed", o.name, spec.seeds[0])
+            log.info("%s is deterministic: one run per problem (seed %d), not one per seed", o.label, spec.seeds[0])
     n_workers = 0
     peak, task_time = {}, {}
     if to_prepare or len(finished) < planned:

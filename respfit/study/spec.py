@@ -27,7 +27,10 @@ A study file, with every key (see docs/study.md)::
 
     [[optimizers]]
     name = "adaptive-ea"
-    settings = { population_size = 40 }
+    label = "adaptive-ea-rank"     # optional; default: the name. Names the method in runs,
+                                   # tables and figures, so one optimiser can be declared
+                                   # several times with different settings
+    settings = { population_size = 40, stress_reference = "rank" }
     budget = 2000                  # optional: this optimiser's own budget
 
     [cluster]                      # optional: an existing Dask cluster, TLS files
@@ -81,7 +84,7 @@ _TOP = ("name", "description", "states", "seeds", "budget", "stopping", "fairnes
         "optimizers", "cluster")
 _PATIENT = ("name", "phantom", "bundle", "labels", "label_map", "reference", "states", "prepare")
 _PHANTOM = ("case", "scale", "seed", "label_noise", "phases")
-_OPTIMIZER = ("name", "settings", "budget")
+_OPTIMIZER = ("name", "label", "settings", "budget")
 _FAIRNESS = ("reference", "pairing", "enabled")
 _CLUSTER = ("scheduler", "tls_ca_file", "tls_cert", "tls_key")
 
@@ -109,8 +112,10 @@ class PatientSpec:
 
 @dataclass(frozen=True)
 class OptimizerSpec:
-    """One optimiser of the study: its registered name, the settings given (stopping
-    settings merged in), its budget and its fairness terms."""
+    """One method of the study: a registered optimiser (``name``) with the settings
+    given (stopping settings merged in), its budget and its fairness terms. ``label``
+    names the method in run ids, runs.csv and the report (the name unless the study
+    file gives one)."""
 
     name: str
     settings: dict
@@ -119,15 +124,23 @@ class OptimizerSpec:
     equal_evaluations: bool    # runs with the reference run's evaluation count as budget
     deterministic: bool        # runs once per problem, not once per seed
     adaptive_fitness: bool
+    label: str = ""
+
+    def __post_init__(self):
+        if not self.label:
+            object.__setattr__(self, "label", self.name)
 
     @property
     def needs_reference(self) -> bool:
         return self.fair_fitness == "evolved" or self.equal_evaluations
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "settings": self.settings, "budget": self.budget,
-                "fair_fitness": self.fair_fitness, "equal_evaluations": self.equal_evaluations,
-                "deterministic": self.deterministic}
+        out = {"name": self.name, "settings": self.settings, "budget": self.budget,
+               "fair_fitness": self.fair_fitness, "equal_evaluations": self.equal_evaluations,
+               "deterministic": self.deterministic}
+        if self.label != self.name:  # recorded only when given: a study without labels keeps its digest
+            out["label"] = self.label
+        return out
 
 
 @dataclass(frozen=True)
@@ -149,13 +162,14 @@ class StudySpec:
     budget: int
     patients: tuple[PatientSpec, ...]
     optimizers: tuple[OptimizerSpec, ...]
-    reference: str | None      # the optimiser whose runs give the fairness terms
+    reference: str | None      # the label of the method whose runs give the fairness terms
     pairing: str
     model: dict
     cluster: ClusterSpec
 
-    def optimizer(self, name: str) -> OptimizerSpec:
-        return next(o for o in self.optimizers if o.name == name)
+    def optimizer(self, label: str) -> OptimizerSpec:
+        """The declared method with this label."""
+        return next(o for o in self.optimizers if o.label == label)
 
     def to_dict(self) -> dict:
         """Everything that decides the runs (not the cluster): recorded in study.json."""
@@ -378,6 +392,9 @@ def _optimizer(w: _Where, i: int, raw, budget: int, stopping: dict, fairness: bo
         instance.validated_settings()  # relations between settings
     except RespfitError as exc:
         raise w.error(f"{key}.settings", str(exc)) from None
+    label = _string(w, f"{key}.label", raw.get("label", name))
+    if not _NAME.match(label) or "__" in label:
+        raise w.error(f"{key}.label", f"{label!r}: use letters, digits, '.', '-' and '_' (not '__'): it names files")
     own_budget = _whole(w, f"{key}.budget", raw["budget"], low=1) if "budget" in raw else budget
     # the class's declarations, read as respfit.fairness.fair_terms reads them
     own = bool(cls.adaptive_fitness) or bool(getattr(cls, "multi_objective", False))
@@ -385,7 +402,7 @@ def _optimizer(w: _Where, i: int, raw, budget: int, stopping: dict, fairness: bo
     equal = not own and bool(getattr(cls, "equal_evaluations", False))
     if not fairness and not own:
         fair, equal = "plain", False
-    spec = OptimizerSpec(name=name, settings=settings, budget=own_budget, fair_fitness=fair, equal_evaluations=equal,
+    spec = OptimizerSpec(name=name, label=label, settings=settings, budget=own_budget, fair_fitness=fair, equal_evaluations=equal,
                          deterministic=bool(instance.is_deterministic()), adaptive_fitness=bool(cls.adaptive_fitness))
     return spec, used
 
@@ -437,8 +454,11 @@ def load_study(path: str | os.PathLike) -> StudySpec:
     optimizers, used = [], set()
     for i, o in enumerate(raw["optimizers"]):
         spec, u = _optimizer(w, i, o, budget, stopping, enabled)
-        if spec.name in [x.name for x in optimizers]:
-            raise w.error(f"optimizers[{i}].name", f"{spec.name!r} is declared twice")
+        labels = [x.label for x in optimizers]
+        if spec.label in labels:
+            where = f"optimizers[{i}].label" if isinstance(o, dict) and "label" in o else f"optimizers[{i}].name"
+            raise w.error(where, f"{spec.label!r} is declared twice (optimizers[{labels.index(spec.label)}] too); "
+                                 "give each declaration of one optimiser its own label = \"...\"")
         optimizers.append(spec)
         used |= u
     for k in stopping:
@@ -449,17 +469,17 @@ def load_study(path: str | os.PathLike) -> StudySpec:
     reference = fairness.get("reference")
     if reference is not None:
         reference = _string(w, "fairness.reference", reference)
-        if reference not in [o.name for o in optimizers]:
-            raise w.error("fairness.reference", f"{reference!r} is not a declared optimiser; declared: "
-                                                f"{', '.join(o.name for o in optimizers)}")
-        if not next(o for o in optimizers if o.name == reference).adaptive_fitness:
+        if reference not in [o.label for o in optimizers]:
+            raise w.error("fairness.reference", f"{reference!r} is not a declared method; declared: "
+                                                f"{', '.join(o.label for o in optimizers)}")
+        if not next(o for o in optimizers if o.label == reference).adaptive_fitness:
             raise w.error("fairness.reference", f"{reference} has no adaptive fitness; the evolved weights come "
                                                 "from an optimiser whose class declares adaptive_fitness")
     else:
-        reference = next((o.name for o in optimizers if o.adaptive_fitness), None)
+        reference = next((o.label for o in optimizers if o.adaptive_fitness), None)
     for i, o in enumerate(optimizers):
         if o.needs_reference and reference is None:
-            raise w.error(f"optimizers[{i}]", f"{o.name} takes its weights or budget from an adaptive run "
+            raise w.error(f"optimizers[{i}]", f"{o.label} takes its weights or budget from an adaptive run "
                                               "(docs/method.md section 7), but no declared optimiser has adaptive "
                                               "fitness; declare one (e.g. adaptive-ea), or set [fairness] "
                                               "enabled = false")

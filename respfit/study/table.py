@@ -1,6 +1,7 @@
 """``DIR/runs.csv``: one row per run of a study, from its run files.
 
-Columns, in this order: run_id, patient, state, optimizer, seed, evaluations,
+Columns, in this order: run_id, patient, state, optimizer (the method's label:
+the registered name unless the study file gives ``label``), seed, evaluations,
 wall_time_s, stop_reason; then for each organ o in the results' ``objectives``
 order: identity_<o>_rms_mm, <o>_rms_mm, <o>_mean_mm, <o>_hausdorff_mm (mm; the
 identity is no motion, the others at the best parameters); then result (the run
@@ -42,7 +43,7 @@ def row(task, result: dict, organs: list[str]) -> list:
     """The row of one run: ``task`` a :class:`~respfit.study.graph.RunTask`,
     ``result`` its run file (one RUN)."""
     (run,) = result["runs"]
-    values = [task.run_id, task.patient, task.state, task.optimizer.name, run["seed"], run["evaluations"],
+    values = [task.run_id, task.patient, task.state, task.optimizer.label, run["seed"], run["evaluations"],
               run["wall_time_s"], run["stop_reason"]]
     for organ in organs:
         ident, best = run["identity"].get(organ), run["best"].get(organ)
