@@ -254,3 +254,45 @@ def test_the_study_name_comes_from_study_json_when_present(tmp_path):
     assert read_study(folder).name == "vidal <2012>"
     text = write_study_report(folder, maps=False).read_text(encoding="utf-8")
     assert "<h1>Study vidal &lt;2012&gt;</h1>" in text
+
+
+def test_link_violations_and_the_mutation_spread_are_reported_when_the_runs_carry_them(tmp_path):
+    import json
+
+    folder = write_study(tmp_path / "s", [e for e in entries() if e[0] == "P1" and e[2] in ("adaptive-ea", "basic-ga")])
+    table = folder / "runs.csv"
+    with open(table, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    header = list(rows[0])
+    extra = [c for o in ("diaphragm", "liver") for c in (f"{o}_violated_fraction", f"{o}_max_violation_mm")]
+    for k, row in enumerate(rows):  # the liver's cells left empty on the basic GA's runs: not reported
+        ga = row["optimizer"] == "basic-ga"
+        row.update({"diaphragm_violated_fraction": 0.01 * k, "diaphragm_max_violation_mm": 2.0 + k,
+                    "liver_violated_fraction": "" if ga else 0.1, "liver_max_violation_mm": "" if ga else 4.0})
+        run_file = folder / row["result"]
+        data = json.loads(run_file.read_text())
+        for g, h in enumerate(data["runs"][0]["history"]):  # the adaptive EA's sigma, shrinking
+            if not ga:
+                h["info"] = {"sigma_quantiles": {"q10": 0.1 / (g + 1), "median": 0.2 / (g + 1), "q90": 0.3 / (g + 1)}}
+        run_file.write_text(json.dumps(data))
+    with open(table, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=header[:-1] + extra + ["result"])
+        writer.writeheader()
+        writer.writerows(rows)
+    summary = patient_summary(read_study(folder))
+    ea_rows = [k for k, r in enumerate(rows) if r["optimizer"] == "adaptive-ea"]
+    ea = summary[("P1", "adaptive-ea")]
+    assert ea["violated_fraction"]["diaphragm"] == pytest.approx(np.median([0.01 * k for k in ea_rows]))
+    assert ea["max_violation_mm"] == {"diaphragm": 2.0 + max(ea_rows), "liver": 4.0}
+    assert set(summary[("P1", "basic-ga")]["violated_fraction"]) == {"diaphragm"}
+    page = write_study_report(folder, maps=False).read_text()
+    assert "The model at the best parameters" in page and "liver links outside limits (median %)" in page
+    assert "figures/sigma_P1.png" in page
+    (w, h), size = png_size(folder / "figures" / "sigma_P1.png")
+    assert w >= 400 and size > 10_000
+
+
+def test_a_study_without_violation_columns_reports_no_violations_table(study):
+    folder, page = study
+    assert "The model at the best parameters" not in page.read_text()
+    assert all(r.violated_fraction == {} for r in read_study(folder).runs)

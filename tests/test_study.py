@@ -102,7 +102,8 @@ def test_the_table_has_exactly_the_declared_rows(baseline):
                           "stop_reason"]
     organs = json.loads((baseline.directory / "runs" / f"{EXPECTED_IDS[0]}.json").read_text())["objectives"]
     assert header[8:-1] == [c for o in organs for c in (f"identity_{o}_rms_mm", f"{o}_rms_mm", f"{o}_mean_mm",
-                                                        f"{o}_hausdorff_mm")]
+                                                        f"{o}_hausdorff_mm", f"{o}_violated_fraction",
+                                                        f"{o}_max_violation_mm")]
     assert header[-1] == "result"
     assert [r[0] for r in body] == EXPECTED_IDS
     for r in body:
@@ -112,6 +113,10 @@ def test_the_table_has_exactly_the_declared_rows(baseline):
         assert int(record["evaluations"]) == one["evaluations"] and int(record["seed"]) == one["seed"]
         assert float(record[f"{organs[1]}_rms_mm"]) == one["best"][organs[1]]["rms_mm"]
         assert record["state"] == one["state"] == "exhale" and run["optimizer"]["name"] == record["optimizer"]
+        for o in organs:  # the model's link violations at the best, from the run's record
+            links = one["diagnostics_at_best"][o]
+            assert float(record[f"{o}_violated_fraction"]) == links["violated_fraction"]
+            assert float(record[f"{o}_max_violation_mm"]) == links["max_violation_mm"] >= 0
     assert not list((baseline.directory / "checkpoints").iterdir())
     assert baseline.report == baseline.directory / "report.html" and baseline.report.is_file()
 
@@ -301,3 +306,38 @@ def test_no_process_survives_a_killed_study(bundles, tmp_path):
     proc.wait()
     _gone, alive = psutil.wait_procs(family, timeout=20)
     assert not alive, [p.cmdline() for p in alive]
+
+
+LABELLED = """
+name = "labelled"
+seeds = 1
+budget = 60
+[[patients]]
+name = "A"
+bundle = "{bundle}"
+[[optimizers]]
+name = "adaptive-ea"
+label = "ea-population"
+settings = {{ population_size = 20 }}
+[[optimizers]]
+name = "adaptive-ea"
+label = "ea-rank"
+settings = {{ population_size = 20, stress_reference = "rank" }}
+"""
+
+
+def test_one_optimiser_under_two_labels_runs_as_two_methods(bundles, tmp_path):
+    path = tmp_path / "labelled.toml"
+    path.write_text(LABELLED.format(bundle=bundles["A"]))
+    result = run_study(path, tmp_path / "out", workers=1)
+    assert [t.run_id for t in result.tasks] == ["A__exhale__ea-population__s0", "A__exhale__ea-rank__s0"]
+    with open(result.runs_csv, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["optimizer"] for r in rows] == ["ea-population", "ea-rank"]
+    files = [json.loads((result.directory / r["result"]).read_text()) for r in rows]
+    assert [f["optimizer"]["name"] for f in files] == ["adaptive-ea", "adaptive-ea"]
+    assert [f["optimizer"]["settings"]["stress_reference"] for f in files] == ["population", "rank"]
+    page = result.report.read_text()
+    assert "Adaptive method(s) (optimiser class declares adaptive fitness): ea-population, ea-rank." in page
+    assert (result.directory / "figures" / "sigma_A.png").is_file() and "Mutation spread" in page
+    assert "The model at the best parameters" in page

@@ -26,7 +26,7 @@ import numpy as np
 from .errormaps import save_figure
 
 __all__ = ["bar_figure", "fit_convergence_figure", "method_colours", "organ_colours", "pareto_figure",
-           "save_figure", "step_values", "study_convergence_figure"]
+           "save_figure", "sigma_figure", "step_values", "study_convergence_figure"]
 
 
 def _pyplot():
@@ -177,6 +177,51 @@ def study_convergence_figure(curves: dict, organs, identity: dict | None = None,
     fig.suptitle(title + (": " if title else "") + "median and interquartile band over runs", fontsize=10)
     fig.tight_layout()
     fig.respfit_data = data
+    return fig
+
+
+def sigma_figure(curves: dict, *, title: str = ""):
+    """The mutation spread over generations, per method.
+
+    curves : ``{method: [run, ...]}``, RUN records whose ``history`` entries carry
+    ``info["sigma_quantiles"]`` (``q10``, ``median``, ``q90``; unit-cube units; the
+    adaptive EA records them). Per method: the median over runs of each generation's
+    median sigma (line) and the medians of its q10 and q90 (band), on a log axis.
+    Methods without the record are left out; returns None when none has it.
+    ``fig.respfit_data``: ``{method: (generations, q10, median, q90)}``.
+    """
+    series = {}
+    for method, runs in curves.items():
+        rows = [[(h["generation"], h["info"]["sigma_quantiles"]) for h in r["history"]
+                 if isinstance((h.get("info") or {}).get("sigma_quantiles"), dict)] for r in runs]
+        rows = [r for r in rows if r]
+        if not rows:
+            continue
+        top = max(g for r in rows for g, _ in r)
+        gens = np.arange(top + 1)
+        q = {k: np.full((len(rows), len(gens)), np.nan) for k in ("q10", "median", "q90")}
+        for i, r in enumerate(rows):
+            for g, values in r:
+                for k in q:
+                    q[k][i, g] = values[k]
+        have = ~np.all(np.isnan(q["median"]), axis=0)
+        series[method] = (gens[have], *(np.nanmedian(q[k][:, have], axis=0) for k in ("q10", "median", "q90")))
+    if not series:
+        return None
+    plt = _pyplot()
+    colours = method_colours(list(curves))
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for method, (gens, lo, med, hi) in series.items():
+        ax.plot(gens, med, color=colours[method], lw=1.5, label=method)
+        ax.fill_between(gens, lo, hi, color=colours[method], alpha=0.2, lw=0)
+    ax.set_yscale("log")
+    ax.set_xlabel("generation")
+    ax.set_ylabel("mutation sigma (unit cube)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    ax.set_title(title + (": " if title else "") + "median sigma, band q10-q90", fontsize=10)
+    fig.tight_layout()
+    fig.respfit_data = series
     return fig
 
 

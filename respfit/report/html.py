@@ -67,8 +67,8 @@ def figures_html(items) -> str:
 def study_page(*, name: str, date: str, version: str, study, summary: dict, statistics: list, adaptive: list,
                figures: dict, notes: list) -> str:
     """The study report page. summary : :func:`respfit.report.study.patient_summary`;
-    statistics : the rows of statistics.csv; figures : ``{"bars"|"convergence"|"maps":
-    [(src, caption)]}``."""
+    statistics : the rows of statistics.csv; figures : ``{"bars"|"convergence"|"sigma"|
+    "maps": [(src, caption)]}``."""
     organs = list(study.organs)
     n_runs = len(study.runs)
     parts = [f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
@@ -92,6 +92,22 @@ def study_page(*, name: str, date: str, version: str, study, summary: dict, stat
         rows.append([("t", patient), ("t", method), s["runs"], s["states"]]
                     + [f"{s['rms_mm'][o]:.3f} ± {s['std_mm'][o]:.3f}" for o in organs] + [f"{s['evaluations']:.0f}"])
     parts.append(table(headers, rows))
+
+    with_links = [(k, s) for k, s in summary.items() if s.get("violated_fraction")]
+    if with_links:
+        parts.append("<h2>The model at the best parameters</h2>")
+        parts.append("<p>The share of each organ's links outside their limits when the model has run at a run's "
+                     "best parameters (median over the method's runs), and the largest residual (over its runs): "
+                     "how far the scored shape is from one the material limits allow (docs/method.md section "
+                     "6).</p>")
+        link_organs = [o for o in organs if any(o in s["violated_fraction"] for _, s in with_links)]
+        headers = ["patient", "method"] + [f"{o} links outside limits (median %)" for o in link_organs] \
+            + [f"{o} largest residual mm" for o in link_organs]
+        rows = [[("t", patient), ("t", method)]
+                + [_num(100 * s["violated_fraction"][o], 2) if o in s["violated_fraction"] else "" for o in link_organs]
+                + [_num(s["max_violation_mm"][o]) if o in s["max_violation_mm"] else "" for o in link_organs]
+                for (patient, method), s in with_links]
+        parts.append(table(headers, rows))
 
     parts.append("<h2>Is the adaptive method more accurate and more stable?</h2>")
     parts.append(
@@ -126,6 +142,14 @@ def study_page(*, name: str, date: str, version: str, study, summary: dict, stat
                  "the best weighted fitness against evaluations; a run that stopped early keeps its final value; "
                  "dashed: no motion.</p>")
     parts.append(figures_html(figures.get("convergence", [])))
+
+    if figures.get("sigma"):
+        parts.append("<h2>Mutation spread</h2>")
+        parts.append("<p>Per patient and method whose optimiser records it (the adaptive EA): the mutation sigma of "
+                     "the generation's individuals (unit-cube units, log scale) against generations; line: the "
+                     "median over runs and states of each generation's median sigma; band: the medians of its 10% "
+                     "and 90% quantiles.</p>")
+        parts.append(figures_html(figures["sigma"]))
 
     parts.append("<h2>Error maps</h2>")
     parts.append("<p>Per patient: the state with the largest no-motion error (summed over organs) and its run with "

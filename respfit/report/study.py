@@ -3,7 +3,8 @@
 The study folder holds ``runs.csv`` (one row per run: run_id, patient, state,
 optimizer, seed, evaluations, wall_time_s, stop_reason, then per organ in the
 objectives' order ``identity_<organ>_rms_mm``, ``<organ>_rms_mm``, ``<organ>_mean_mm``,
-``<organ>_hausdorff_mm``, then ``result``: the run's file, relative to the folder) and
+``<organ>_hausdorff_mm``, optionally ``<organ>_violated_fraction`` and
+``<organ>_max_violation_mm``, then ``result``: the run's file, relative to the folder) and
 the run files (respfit-fit/2 results with one run each). Organ names are read from
 the header.
 
@@ -23,6 +24,9 @@ the header.
   run shown is the run of that state, over all methods and seeds, with the lowest
   final E_RMS summed over organs (fitness values of different methods use different
   weights and are not comparable).
+- ``figures/sigma_<patient>.png``: per patient, for the methods whose histories
+  record the mutation sigma (the adaptive EA), its median and 10-90% band over
+  generations (:func:`respfit.report.figures.sigma_figure`).
 - ``statistics.csv`` (:func:`respfit.report.statistics.study_statistics`) and
   ``report.html`` (:mod:`respfit.report.html`).
 """
@@ -45,7 +49,7 @@ from .._io import atomic_directory, atomic_write_text
 from ..errors import InputError, RespfitError
 # runs.csv's columns, as the study writes them: the fixed leading ones, each organ's, then result
 from ..study.table import FIXED_COLUMNS as RUN_COLUMNS
-from ..study.table import ORGAN_COLUMNS
+from ..study.table import ORGAN_COLUMNS, VIOLATION_COLUMNS
 
 log = logging.getLogger("respfit.report")
 
@@ -68,6 +72,8 @@ class StudyRun:
     mean_mm: dict
     hausdorff_mm: dict
     result: Path
+    violated_fraction: dict = field(default_factory=dict)   # {organ: share of links}, organs reported only
+    max_violation_mm: dict = field(default_factory=dict)    # {organ: mm}
 
     def total_rms_mm(self) -> float:
         return float(sum(self.rms_mm.values()))
@@ -166,7 +172,10 @@ def read_study(study_dir: str | os.PathLike) -> Study:
         if None in row or any(row.get(c) is None for c in expected):
             raise InputError(f"{where}: has {len(row) - (None in row)} fields, the header {len(header)}")
 
-        def per_organ(pattern, row=row, where=where):
+        def per_organ(pattern, row=row, where=where, optional=False):
+            if optional:  # columns a table may lack, cells a run may leave empty
+                return {o: _number(row[pattern.format(o)], float, where, pattern.format(o)) for o in organs
+                        if row.get(pattern.format(o)) not in (None, "")}
             return {o: _number(row[pattern.format(o)], float, where, pattern.format(o)) for o in organs}
 
         runs.append(StudyRun(
@@ -176,6 +185,8 @@ def read_study(study_dir: str | os.PathLike) -> Study:
             wall_time_s=_number(row["wall_time_s"], float, where, "wall_time_s"), stop_reason=row["stop_reason"],
             identity_rms_mm=per_organ("identity_{}_rms_mm"), rms_mm=per_organ("{}_rms_mm"),
             mean_mm=per_organ("{}_mean_mm"), hausdorff_mm=per_organ("{}_hausdorff_mm"),
+            violated_fraction=per_organ(VIOLATION_COLUMNS[0], optional=True),
+            max_violation_mm=per_organ(VIOLATION_COLUMNS[1], optional=True),
             result=directory / row["result"]))
     if not runs:
         raise InputError(f"{table}: has no runs; run the study first")
@@ -201,7 +212,10 @@ def patient_summary(study: Study) -> dict:
     """Per (patient, method): ``rms_mm`` and ``std_mm`` ``{organ: mm}`` (per state the
     mean and the standard deviation over seeds, ddof=1, 0 for one run; each averaged
     over the patient's states), ``evaluations`` (mean over all its runs), ``runs`` and
-    ``states`` (counts)."""
+    ``states`` (counts), and the model's link violations at the best parameters over
+    all its runs: ``violated_fraction`` (median share of links outside their limits)
+    and ``max_violation_mm`` (the largest residual), ``{organ: value}`` for the organs
+    whose runs report them."""
     out = {}
     for patient in study.patients:
         for method in study.methods:
@@ -217,8 +231,12 @@ def patient_summary(study: Study) -> dict:
                     m.append(v.mean())
                     s.append(v.std(ddof=1) if len(v) > 1 else 0.0)
                 means[organ], stds[organ] = float(np.mean(m)), float(np.mean(s))
+            fractions = {o: [r.violated_fraction[o] for r in runs if o in r.violated_fraction] for o in study.organs}
+            largest = {o: [r.max_violation_mm[o] for r in runs if o in r.max_violation_mm] for o in study.organs}
             out[(patient, method)] = {"rms_mm": means, "std_mm": stds, "runs": len(runs), "states": len(states),
-                                      "evaluations": float(np.mean([r.evaluations for r in runs]))}
+                                      "evaluations": float(np.mean([r.evaluations for r in runs])),
+                                      "violated_fraction": {o: float(np.median(v)) for o, v in fractions.items() if v},
+                                      "max_violation_mm": {o: float(np.max(v)) for o, v in largest.items() if v}}
     return out
 
 
@@ -290,7 +308,7 @@ def write_study_report(study_dir: str | os.PathLike, *, maps: bool = True,
     """
     from .. import __version__
     from .errormaps import before_after_panels, render_error_maps, run_error_maps
-    from .figures import bar_figure, save_figure, study_convergence_figure
+    from .figures import bar_figure, save_figure, sigma_figure, study_convergence_figure
     from .html import study_page
     from .statistics import STATISTICS_COLUMNS, study_statistics
 
@@ -304,7 +322,7 @@ def write_study_report(study_dir: str | os.PathLike, *, maps: bool = True,
     names = _Names()
     notes = []
     with atomic_directory(directory / "figures", force=True, protect=[directory / "runs.csv"]) as tmp:
-        figures = {"bars": [], "convergence": [], "maps": []}
+        figures = {"bars": [], "convergence": [], "sigma": [], "maps": []}
         for organ in organs:
             name = names("bars", organ)
             save_figure(bar_figure(summary, organ, patients, methods), tmp / name)
@@ -330,6 +348,14 @@ def write_study_report(study_dir: str | os.PathLike, *, maps: bool = True,
                 name = names("convergence", patient, state)
                 save_figure(study_convergence_figure(curves, organs, identity, title=f"{patient} {state}"), tmp / name)
                 figures["convergence"].append((name, f"{patient}, {state}"))
+        for patient in patients:  # the mutation spread of the methods that record it
+            runs = [r for r in study.runs if r.patient == patient]
+            fig = sigma_figure({m: [study.record(r) for r in runs if r.optimizer == m] for m in methods},
+                               title=patient)
+            if fig is not None:
+                name = names("sigma", patient)
+                save_figure(fig, tmp / name)
+                figures["sigma"].append((name, f"{patient}: mutation sigma over generations"))
         if maps:
             for patient in patients:
                 run = map_run(study, patient)
