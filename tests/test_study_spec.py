@@ -224,3 +224,19 @@ def test_one_optimiser_declared_twice_under_two_labels_is_two_methods(tmp_path):
 def test_a_bad_label_is_one_error_naming_it(tmp_path, edit, message):
     with pytest.raises(InputError, match="quick.toml: " + message):
         load_study(write(tmp_path, edit(LABELLED)))
+
+
+@pytest.mark.parametrize("name, seeds, scale", [("stress-readings.toml", 5, 0.5), ("stress-readings-full.toml", 15, 1.0)])
+def test_the_stress_reading_pipelines_list_the_adaptive_ea_once_per_reading(name, seeds, scale):
+    from respfit.optimizers import available_optimizers
+    from respfit.optimizers.evolutionary import STRESS_REFERENCES
+
+    if not any(i.name == "cma" and i.status == "ok" for i in available_optimizers()):
+        pytest.skip("the cma plugin is not installed (pip install ./plugins/respfit-cma)")
+    spec = load_study(PIPELINES / name)
+    readings = [o.settings.get("stress_reference") for o in spec.optimizers if o.name == "adaptive-ea"]
+    assert readings == list(STRESS_REFERENCES)  # every reading, each under its own label
+    assert [o.label for o in spec.optimizers] == [f"ea-{r}" for r in readings] + ["basic-ga", "cma"]
+    assert not any(o.needs_reference for o in spec.optimizers) and len(spec.seeds) == seeds
+    assert all(o.settings.get("population_size", 200) == 200 for o in spec.optimizers)
+    assert {p.phantom["scale"] for p in spec.patients} == {scale}
