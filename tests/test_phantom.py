@@ -493,7 +493,7 @@ def test_model_motion_needs_its_own_parameters(tmp_path):
 
 
 @pytest.mark.slow
-def test_model_motion_phantom_is_the_model_at_the_true_parameters(tmp_path):
+def test_model_motion_phantom_is_the_model_at_the_true_parameters(tmp_path, capsys):
     from respfit.model.parameters import DEFAULT_SPACE, NAMES, save_params
     from respfit.phantom.model_motion import default_true_parameters
 
@@ -503,6 +503,8 @@ def test_model_motion_phantom_is_the_model_at_the_true_parameters(tmp_path):
     out = tmp_path / "ph"
     assert cli_main(["phantom", "-o", str(out), "--case", "A", "--scale", "0.5", "--motion", "model",
                      "--params", str(tmp_path / "true.json")]) == 0
+    # the model's reference bundle holds one state on purpose: no warning about it
+    assert "one breathing state only" not in capsys.readouterr().err
     truth = json.loads((out / "truth.json").read_text())
     m = truth["motion"]
     assert m["model"] == "model" and set(m["parameters"]) == set(NAMES)

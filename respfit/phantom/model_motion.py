@@ -22,6 +22,8 @@ scales the tendon displacement ``F``; the other 12 parameters are those of the t
 
 from __future__ import annotations
 
+import logging
+
 import math
 import tempfile
 from pathlib import Path
@@ -115,6 +117,14 @@ def surface_mask(vertices: np.ndarray, faces: np.ndarray, grid: Grid) -> np.ndar
     return parity.astype(bool)
 
 
+class _DropSingleStateWarning(logging.Filter):
+    """Drops prepare's "one breathing state only" warning: the model's reference bundle
+    holds the reference state alone on purpose."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "one breathing state only" not in record.getMessage()
+
+
 class ModelMotion:
     """The respiration model of a phantom's reference state, and its voxelised states.
 
@@ -136,11 +146,15 @@ class ModelMotion:
         with tempfile.TemporaryDirectory(prefix="respfit-phantom-model-") as tmp:
             tmp = Path(tmp)
             sitk.WriteImage(to_sitk(reference_labels, grid), str(tmp / "inhale.nii.gz"), True)
+            single_state = _DropSingleStateWarning()  # one state is what this bundle is for
+            logging.getLogger("respfit.prepare").addFilter(single_state)
             try:
                 patient = prepare([tmp / "inhale.nii.gz"], tmp / "bundle", workers=1)
             except InputError as exc:
                 raise InputError(f"phantom motion 'model': the reference state could not be prepared for the "
                                  f"model ({exc}); use a larger --scale") from None
+            finally:
+                logging.getLogger("respfit.prepare").removeFilter(single_state)
             self.model = RespirationModel.from_patient(patient)
         self._cache: dict[float, object] = {}
 
