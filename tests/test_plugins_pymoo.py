@@ -91,3 +91,16 @@ def test_respfit_fit_names_it_and_records_front_and_compromise(toy_bundle, tmp_p
     assert run["front"] and run["compromise_rule"]
     assert any(m["vector"] == run["best_vector"] for m in run["front"])
     assert set(run["front"][0]["rms_mm"]) == {"diaphragm", "liver"}
+
+
+def test_a_population_pymoo_can_breed_no_new_child_from_stops_as_converged():
+    """pymoo's ask() returns None when duplicate elimination leaves no child (its own
+    loop then terminates): the run stops with a reason and keeps its front."""
+    def no_children_after_generation_3(state, record):
+        if record.generation == 3:
+            state.optimizer.algorithm.ask = lambda: None  # what pymoo's GeneticAlgorithm._infill returns then
+
+    res = run(get_optimizer("nsga2", population_size=10), objective(), budget=1000, seed=2,
+              callbacks=[no_children_after_generation_3])
+    assert res.stop_reason.startswith("converged: pymoo made no new offspring")
+    assert res.evaluations == 40 and res.front  # generations 1-4: the one asked before the stop is still run

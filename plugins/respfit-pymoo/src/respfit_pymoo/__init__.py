@@ -16,7 +16,7 @@ from the run's generator, and the whole algorithm object pickles.
 from __future__ import annotations
 
 import numpy as np
-from respfit.optimizers import Optimizer, Setting
+from respfit.optimizers import Optimizer, OptimizerError, Setting
 
 __all__ = ["NSGA2"]
 __version__ = "0.1.0"
@@ -33,7 +33,10 @@ class NSGA2(Optimizer):
 
     Generation 0 is ``population_size`` uniform samples; each later generation asks
     for ``offspring`` children (fewer when pymoo drops duplicates, or when the budget
-    cuts the last generation short; a cut generation is still told to pymoo).
+    cuts the last generation short; a cut generation is still told to pymoo). When
+    pymoo can make no new child at all (every one a duplicate: the population has
+    converged to a point), the run stops with a "converged" reason; the next
+    generation is therefore asked of pymoo as soon as the last one is told.
     """
 
     name = "nsga2"
@@ -71,9 +74,12 @@ class NSGA2(Optimizer):
         self._algorithm.setup(self._problem, termination=NoTermination(), seed=int(self.rng.integers(0, 2**32 - 1)),
                               verbose=False)
         self._pop = None
+        self._next = None  # the next generation, asked of pymoo when the last one was told
 
     def _ask(self, max_n):
-        pop = self._algorithm.ask()
+        pop, self._next = (self._next if self._next is not None else self._algorithm.ask()), None
+        if pop is None or len(pop) == 0:  # pragma: no cover - _tell stops the run before this
+            raise OptimizerError(f"{self.label()}: pymoo made no candidates")
         if max_n is not None and len(pop) > max_n:
             pop = pop[:max_n]
         self._pop = pop
@@ -86,6 +92,11 @@ class NSGA2(Optimizer):
         pop, self._pop = self._pop, None
         Evaluator().eval(StaticProblem(self._problem, F=np.array(F, dtype=np.float64)), pop)
         self._algorithm.tell(infills=pop)
+        self._next = self._algorithm.ask()  # None or empty: no child that is not a duplicate
+        if self._next is None or len(self._next) == 0:
+            self._next = None
+            self._stop_reason = ("converged: pymoo made no new offspring (every child a duplicate of the "
+                                 "population)")
 
     def _front(self):
         opt = getattr(self._algorithm, "opt", None)
