@@ -22,7 +22,7 @@ from .errors import InputError
 RESULT_FORMAT = "respfit-fit/2"
 
 __all__ = ["RESULT_FORMAT", "history_entry", "progress_text", "format_info", "run_record", "summary",
-           "csv_rows", "write_csv", "load_result", "pick_run", "by_organ"]
+           "csv_rows", "write_csv", "load_result", "best_run", "pick_run", "total_rms_mm", "by_organ"]
 
 
 def by_organ(values, objective_names) -> dict[str, float]:
@@ -215,13 +215,26 @@ def runs_of_state(result: dict, state: str | None, *, source: str = "result") ->
     return runs
 
 
+def total_rms_mm(run: dict) -> float:
+    """A run's final E_RMS summed over its organs (mm): what ranks runs against each
+    other (their fitnesses may use different weights: an adaptive run's evolve)."""
+    total = sum(float(e["rms_mm"]) for e in run["best"].values())
+    return total if math.isfinite(total) else math.inf
+
+
+def best_run(runs) -> dict:
+    """The run of ``runs`` (RUN records) with the lowest :func:`total_rms_mm`; ties go
+    to the lowest run index."""
+    return min(runs, key=lambda r: (total_rms_mm(r), r["run"]))
+
+
 def pick_run(result: dict, *, state: str | None = None, run: int | None = None, source: str = "result") -> dict:
     """One run record of a result: run ``run`` (0-based) of ``state``, or the state's
-    best run (lowest best fitness). ``state`` may be omitted when the result has one."""
+    best run (:func:`best_run`). ``state`` may be omitted when the result has one."""
     runs = runs_of_state(result, state, source=source)
     state = runs[0]["state"]
     if run is None:
-        return min(runs, key=lambda r: (r["best_fitness"] if math.isfinite(r["best_fitness"]) else math.inf, r["run"]))
+        return best_run(runs)
     for r in runs:
         if r["run"] == run:
             return r

@@ -134,13 +134,12 @@ def convergence_plot(result: dict, path: str | os.PathLike) -> None:
 
 
 def best_runs(result: dict) -> dict:
-    """``{state: run}``: per state the run with the lowest final E_RMS summed over organs."""
-    out = {}
-    for r in result["runs"]:
-        total = sum(r["best"][o]["rms_mm"] for o in result["objectives"])
-        if r["state"] not in out or total < out[r["state"]][0]:
-            out[r["state"]] = (total, r)
-    return {s: r for s, (_, r) in out.items()}
+    """``{state: run}``: per state the run with the lowest final E_RMS summed over organs
+    (:func:`respfit.results.best_run`)."""
+    from .results import best_run
+
+    states = dict.fromkeys(r["state"] for r in result["runs"])
+    return {s: best_run([r for r in result["runs"] if r["state"] == s]) for s in states}
 
 
 def _compare_points(result: dict, result_path, others) -> list:

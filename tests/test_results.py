@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 
 from respfit.errors import InputError
-from respfit.results import format_info, history_entry, load_result, pick_run, progress_text
+from respfit.results import best_run, format_info, history_entry, load_result, pick_run, progress_text
 
 NAMES = ("diaphragm", "liver")
 
@@ -44,17 +44,24 @@ def test_progress_text_names_each_organ():
     assert text == "gen 2: 40 evaluations, best E_RMS diaphragm 1.000 mm, liver 2.000 mm; sigma 0.05"
 
 
+def _run(state, k, fitness, errors):
+    return {"state": state, "run": k, "best_fitness": fitness,
+            "best": {o: {"rms_mm": e} for o, e in zip(NAMES, errors)}}
+
+
 def test_pick_run_takes_the_best_run_of_a_state_or_the_one_asked_for():
-    result = {"runs": [{"state": "exhale", "run": 0, "best_fitness": 2.0}, {"state": "exhale", "run": 1, "best_fitness": 1.0},
-                       {"state": "phase05", "run": 0, "best_fitness": 0.5}]}
-    assert pick_run(result, state="exhale")["run"] == 1
-    assert pick_run(result, state="exhale", run=0)["best_fitness"] == 2.0
+    # run 0 has the lower fitness (under its own, evolved weights), run 1 the lower summed E_RMS
+    result = {"runs": [_run("exhale", 0, 1.0, (2.0, 2.0)), _run("exhale", 1, 2.0, (1.5, 1.0)),
+                       _run("exhale", 2, 0.5, (1.0, 1.5)), _run("phase05", 0, 0.5, (1.0, 1.0))]}
+    assert pick_run(result, state="exhale")["run"] == 1  # the tie with run 2 goes to the lower index
+    assert pick_run(result, state="exhale", run=0)["best_fitness"] == 1.0
+    assert best_run(result["runs"][:1] + [_run("exhale", 3, 0.1, (float("nan"), 0.1))])["run"] == 0
     with pytest.raises(InputError, match="several states"):
         pick_run(result)
     with pytest.raises(InputError, match="no run 7"):
         pick_run(result, state="exhale", run=7)
     with pytest.raises(InputError, match="state 'phase05' has no run 3"):  # the state it looked in, by name
-        pick_run({"runs": result["runs"][2:]}, run=3)
+        pick_run({"runs": result["runs"][3:]}, run=3)
     with pytest.raises(InputError, match="no run of state 'phase09'"):
         pick_run(result, state="phase09")
 

@@ -24,7 +24,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="parameters by name (as 'respfit simulate' reads them), or a fit result: its best "
                         "run of the state, measured on the problem it was fitted on (model settings, ranges, rule)")
     p.add_argument("--run", type=int, default=None, metavar="K",
-                   help="with a fit result: run K (0-based) instead of the state's best run")
+                   help="with a fit result: run K (0-based) instead of the state's best run (the lowest "
+                        "final E_RMS summed over organs)")
     p.add_argument("--state", metavar="NAME", default=None,
                    help="target state (default: the only non-reference state)")
     p.add_argument("-o", "--output", metavar="DIR", default=None,

@@ -21,7 +21,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "or a fit result: its best run, simulated with the model settings it was fitted with")
     p.add_argument("--state", metavar="NAME", default=None, help="with a fit result: the state whose run to use")
     p.add_argument("--run", type=int, default=None, metavar="K",
-                   help="with a fit result: run K (0-based) instead of the state's best run")
+                   help="with a fit result: run K (0-based) instead of the state's best run (the lowest "
+                        "final E_RMS summed over organs)")
     p.add_argument("-o", "--output", default="simulated", metavar="OUT",
                    help="output folder for liver.ply, diaphragm.ply, params.json, diagnostics.json (default ./simulated)")
     p.add_argument("--membership", choices=("hard", "smooth"), default="hard",
