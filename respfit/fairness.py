@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["FairTerms", "fair_terms", "reference_runs"]
+__all__ = ["FairTerms", "declared_terms", "fair_terms", "reference_runs"]
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,17 @@ class FairTerms:
     reason: str
 
 
+def declared_terms(optimizer_cls) -> tuple[str, bool]:
+    """``(fitness, equal_evaluations)`` an optimiser class declares for a fair
+    comparison: fitness ``"own"`` (adaptive or multi-objective optimisers),
+    ``"evolved"`` (the reference run's final weights) or ``"plain"``; and whether it
+    is given the reference run's evaluation count (never with its own fitness)."""
+    if optimizer_cls.adaptive_fitness or getattr(optimizer_cls, "multi_objective", False):
+        return "own", False
+    fitness = "evolved" if getattr(optimizer_cls, "fair_fitness", "evolved") == "evolved" else "plain"
+    return fitness, bool(getattr(optimizer_cls, "equal_evaluations", False))
+
+
 def fair_terms(optimizer_cls, reference_runs: list[dict]) -> FairTerms:
     """The terms of ``optimizer_cls`` against reference runs of an adaptive optimiser
     on the same problem (run records of a fit result, one or more: the weights are
@@ -48,9 +59,10 @@ def fair_terms(optimizer_cls, reference_runs: list[dict]) -> FairTerms:
         return FairTerms(None, None, f"{name} evolves its own weights")
     if optimizer_cls.multi_objective:
         return FairTerms(None, None, f"{name} searches the errors themselves (multi-objective)")
+    fitness, equal = declared_terms(optimizer_cls)
     weights = None
     reason = []
-    if optimizer_cls.fair_fitness == "evolved":
+    if fitness == "evolved":
         finals = [r.get("weights_final") for r in reference_runs]
         if not all(isinstance(w, dict) and w for w in finals):
             raise InputError("fairness: a reference run has no final weights ('weights_final'); "
@@ -61,7 +73,7 @@ def fair_terms(optimizer_cls, reference_runs: list[dict]) -> FairTerms:
     else:
         reason.append("the plain fitness")
     budget = None
-    if optimizer_cls.equal_evaluations:
+    if equal:
         budget = int(round(np.mean([r["evaluations"] for r in reference_runs])))
         reason.append(f"the reference's {budget} evaluations")
     return FairTerms(weights, budget, f"{name} is given " + " and ".join(reason))

@@ -51,3 +51,13 @@ def test_a_reference_without_weights_is_refused():
         fair_terms(get_optimizer_class("powell"), [{"weights_final": None, "evaluations": 10}])
     with pytest.raises(InputError, match="no reference runs"):
         fair_terms(get_optimizer_class("powell"), [])
+
+
+def test_each_built_in_declares_the_terms_of_the_source_comparison():
+    from respfit.fairness import declared_terms
+    from respfit.optimizers import get_optimizer_class
+
+    got = {n: declared_terms(get_optimizer_class(n))
+           for n in ("adaptive-ea", "basic-ga", "random-search", "nelder-mead", "powell")}
+    assert got == {"adaptive-ea": ("own", False), "basic-ga": ("plain", False), "random-search": ("evolved", True),
+                   "nelder-mead": ("evolved", False), "powell": ("evolved", False)}

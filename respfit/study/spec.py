@@ -396,11 +396,10 @@ def _optimizer(w: _Where, i: int, raw, budget: int, stopping: dict, fairness: bo
     if not _NAME.match(label) or "__" in label:
         raise w.error(f"{key}.label", f"{label!r}: use letters, digits, '.', '-' and '_' (not '__'): it names files")
     own_budget = _whole(w, f"{key}.budget", raw["budget"], low=1) if "budget" in raw else budget
-    # the class's declarations, read as respfit.fairness.fair_terms reads them
-    own = bool(cls.adaptive_fitness) or bool(getattr(cls, "multi_objective", False))
-    fair = "own" if own else ("evolved" if getattr(cls, "fair_fitness", "evolved") == "evolved" else "plain")
-    equal = not own and bool(getattr(cls, "equal_evaluations", False))
-    if not fairness and not own:
+    from ..fairness import declared_terms
+
+    fair, equal = declared_terms(cls)  # the class's declarations, as respfit.fairness.fair_terms reads them
+    if not fairness and fair != "own":
         fair, equal = "plain", False
     spec = OptimizerSpec(name=name, label=label, settings=settings, budget=own_budget, fair_fitness=fair, equal_evaluations=equal,
                          deterministic=bool(instance.is_deterministic()), adaptive_fitness=bool(cls.adaptive_fitness))
