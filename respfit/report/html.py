@@ -145,10 +145,10 @@ def study_page(*, name: str, date: str, version: str, study, summary: dict, stat
 
     if figures.get("sigma"):
         parts.append("<h2>Mutation spread</h2>")
-        parts.append("<p>Per patient and method whose optimiser records it (the adaptive EA): the mutation sigma of "
-                     "the generation's individuals (unit-cube units, log scale) against generations; line: the "
-                     "median over runs and states of each generation's median sigma; band: the medians of its 10% "
-                     "and 90% quantiles.</p>")
+        parts.append("<p>Per patient and method whose optimiser records it (the adaptive EA; the basic GA's is "
+                     "fixed): the mutation sigma of the generation's individuals (unit-cube units, log scale) "
+                     "against generations; line: the median over runs and states of each generation's median "
+                     "sigma; band: the medians of its 10% and 90% quantiles.</p>")
         parts.append(figures_html(figures["sigma"]))
 
     parts.append("<h2>Error maps</h2>")

@@ -25,7 +25,7 @@ the header.
   final E_RMS summed over organs (fitness values of different methods use different
   weights and are not comparable).
 - ``figures/sigma_<patient>.png``: per patient, for the methods whose histories
-  record the mutation sigma (the adaptive EA), its median and 10-90% band over
+  record the mutation sigma (the adaptive EA and the basic GA), its median and 10-90% band over
   generations (:func:`respfit.report.figures.sigma_figure`).
 - ``statistics.csv`` (:func:`respfit.report.statistics.study_statistics`) and
   ``report.html`` (:mod:`respfit.report.html`).
