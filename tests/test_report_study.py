@@ -296,3 +296,20 @@ def test_a_study_without_violation_columns_reports_no_violations_table(study):
     folder, page = study
     assert "The model at the best parameters" not in page.read_text()
     assert all(r.violated_fraction == {} for r in read_study(folder).runs)
+
+
+def test_the_pool_of_all_problems_finds_what_it_should(study):
+    folder, page = study
+    with open(folder / "statistics_pooled.csv", newline="") as handle:
+        rows = {(r["organ"], r["method"]): r for r in csv.DictReader(handle)}
+    assert set(rows) == {(o, m) for o in ("diaphragm", "liver") for m in ("basic-ga", "random-search", "nelder-mead")}
+    for organ in ("diaphragm", "liver"):
+        ga = rows[(organ, "basic-ga")]  # 3 problems x 10 seeds, every problem's GA clearly worse
+        assert ga["problems"] == "3" and ga["n"] == ga["adaptive_n"] == "30" and ga["problems_adaptive_lower"] == "3"
+        assert float(ga["p_holm"]) < 1e-6 and ga["significant"] == "True" and ga["direction"] == "adaptive lower"
+        assert float(ga["median_ratio"]) > float(ga["adaptive_median_ratio"])
+        rs = rows[(organ, "random-search")]  # the null case
+        assert rs["significant"] == "False" and float(rs["p_value"]) > 0.5
+        nm = rows[(organ, "nelder-mead")]  # one run per problem: 3 values in its pool
+        assert nm["n"] == "3" and nm["test"] == "mann-whitney-u"
+    assert "Over all problems" in page.read_text()

@@ -65,10 +65,10 @@ def figures_html(items) -> str:
 
 
 def study_page(*, name: str, date: str, version: str, study, summary: dict, statistics: list, adaptive: list,
-               figures: dict, notes: list) -> str:
+               figures: dict, notes: list, pooled: list = ()) -> str:
     """The study report page. summary : :func:`respfit.report.study.patient_summary`;
-    statistics : the rows of statistics.csv; figures : ``{"bars"|"convergence"|"sigma"|
-    "maps": [(src, caption)]}``."""
+    statistics : the rows of statistics.csv; pooled : those of statistics_pooled.csv;
+    figures : ``{"bars"|"convergence"|"sigma"|"maps": [(src, caption)]}``."""
     organs = list(study.organs)
     n_runs = len(study.runs)
     parts = [f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
@@ -136,6 +136,25 @@ def study_page(*, name: str, date: str, version: str, study, summary: dict, stat
     parts.append(table(headers, rows, classes=classes) if rows else
                  "<p>No tests: the study has no adaptive method, or no other method on the same problems.</p>")
     parts.append('<p>All rows, with the adaptive runs\' own spreads: <a href="statistics.csv">statistics.csv</a>.</p>')
+    if pooled:
+        parts.append("<h3>Over all problems</h3>")
+        parts.append(
+            "<p>Per organ, each run's final E_RMS divided by its problem's no-motion E_RMS, pooled over the problems "
+            "both methods ran, and compared with the two-sided Mann-Whitney U test; p values Holm-corrected over "
+            f"these {sum(1 for r in pooled if r.get('test'))} tests. A few seeds per problem cannot separate methods "
+            "whose differences are a fraction of their spread; the pool of all problems can. <a "
+            'href="statistics_pooled.csv">statistics_pooled.csv</a>.</p>')
+        headers = ["organ", "method", "adaptive", "problems", "n", "median ratio", "adaptive n",
+                   "adaptive median ratio", "problems adaptive lower", "p", "p (Holm)", "significant", "direction"]
+        rows, classes = [], []
+        for r in pooled:
+            rows.append([("t", r["organ"]), ("t", r["method"]), ("t", r["compared_with"]), r["problems"], r["n"],
+                         _num(r["median_ratio"]), r["adaptive_n"], _num(r["adaptive_median_ratio"]),
+                         f"{r['problems_adaptive_lower']} of {r['problems']}", _p(r["p_value"]), _p(r["p_holm"]),
+                         "" if r["significant"] == "" else ("yes" if r["significant"] else "no"),
+                         ("t", r["direction"])])
+            classes.append("sig" if r["significant"] is True else "")
+        parts.append(table(headers, rows, classes=classes))
 
     parts.append("<h2>Convergence</h2>")
     parts.append("<p>Per problem and organ: the median over runs (line) and the interquartile band of the error at "

@@ -14,6 +14,10 @@ The p values of every test of the study are corrected together with Holm's
 step-down method (:func:`holm`), which controls the family-wise error rate;
 ``significant`` is a corrected p below :data:`ALPHA`. The spread over seeds
 (standard deviation with ddof=1, interquartile range) measures stability.
+
+Over all problems at once (:func:`pooled_statistics`): per organ, each run's error as
+a fraction of its problem's no-motion error, pooled over the problems two methods
+share, compared with the Mann-Whitney U test (Holm-corrected over those tests).
 """
 
 from __future__ import annotations
@@ -147,6 +151,56 @@ def study_statistics(values: dict, adaptive_methods) -> list[dict]:
             c = compare(values[(patient, state, organ, m)], values[(patient, state, organ, method)])
             rows.append({**base, "role": "other", "compared_with": m, "test": c.test, "p_value": c.p,
                          "direction": c.direction})
+    corrected = holm([r["p_value"] for r in rows])
+    for r, q in zip(rows, corrected):
+        r["p_holm"] = float(q)
+        r["significant"] = "" if math.isnan(q) else bool(q < ALPHA)
+    return rows
+
+
+POOLED_COLUMNS = ("organ", "method", "compared_with", "problems", "n", "adaptive_n", "median_ratio",
+                  "adaptive_median_ratio", "problems_adaptive_lower", "test", "p_value", "p_holm", "significant",
+                  "direction")
+
+
+def pooled_statistics(values: dict, identity: dict, adaptive_methods) -> list[dict]:
+    """The rows of ``statistics_pooled.csv``: each method against each adaptive method
+    over all the problems both ran, per organ.
+
+    values : ``{(patient, state, organ, method): [final E_RMS mm, ...]}``; identity :
+    ``{(patient, state, organ): no-motion E_RMS mm}``. Each run's error is divided by
+    its problem's no-motion error (a ratio: problems with large and small motion
+    weigh alike), the ratios of the shared problems are pooled, and the two pools
+    compared with the two-sided Mann-Whitney U test; p values are Holm-corrected over
+    these tests. A per-problem test with a handful of seeds cannot separate methods
+    whose differences are a fraction of their spread; the pool of all problems can.
+    ``problems_adaptive_lower``: on how many of the shared problems the adaptive
+    method's mean error is the lower.
+    """
+    adaptive_methods = list(adaptive_methods)
+    methods = list(dict.fromkeys(k[3] for k in values))
+    organs = list(dict.fromkeys(k[2] for k in values))
+    rows = []
+    for organ in organs:
+        for method in methods:
+            if method in adaptive_methods:
+                continue
+            for ref in adaptive_methods:
+                shared = [(p, s) for (p, s, o, m) in values if o == organ and m == method
+                          and (p, s, o, ref) in values and identity.get((p, s, o), 0) > 0]
+                if not shared:
+                    continue
+                ratio = {m: np.concatenate([np.asarray(values[(p, s, organ, m)], dtype=np.float64)
+                                            / identity[(p, s, organ)] for p, s in shared]) for m in (method, ref)}
+                lower = sum(np.mean(values[(p, s, organ, ref)]) < np.mean(values[(p, s, organ, method)])
+                            for p, s in shared)
+                c = compare(ratio[ref], ratio[method]) if len(ratio[method]) > 1 else Comparison("", math.nan, "")
+                rows.append({"organ": organ, "method": method, "compared_with": ref, "problems": len(shared),
+                             "n": len(ratio[method]), "adaptive_n": len(ratio[ref]),
+                             "median_ratio": float(np.median(ratio[method])),
+                             "adaptive_median_ratio": float(np.median(ratio[ref])),
+                             "problems_adaptive_lower": int(lower), "test": c.test, "p_value": c.p,
+                             "direction": c.direction})
     corrected = holm([r["p_value"] for r in rows])
     for r, q in zip(rows, corrected):
         r["p_holm"] = float(q)

@@ -27,8 +27,9 @@ the header.
 - ``figures/sigma_<patient>.png``: per patient, for the methods whose histories
   record the mutation sigma (the adaptive EA and the basic GA), its median and 10-90% band over
   generations (:func:`respfit.report.figures.sigma_figure`).
-- ``statistics.csv`` (:func:`respfit.report.statistics.study_statistics`) and
-  ``report.html`` (:mod:`respfit.report.html`).
+- ``statistics.csv`` (:func:`respfit.report.statistics.study_statistics`: per
+  problem), ``statistics_pooled.csv`` (:func:`respfit.report.statistics.pooled_statistics`:
+  over all problems, per organ) and ``report.html`` (:mod:`respfit.report.html`).
 """
 
 from __future__ import annotations
@@ -310,7 +311,7 @@ def write_study_report(study_dir: str | os.PathLike, *, maps: bool = True,
     from .errormaps import before_after_panels, render_error_maps, run_error_maps
     from .figures import bar_figure, save_figure, sigma_figure, study_convergence_figure
     from .html import study_page
-    from .statistics import STATISTICS_COLUMNS, study_statistics
+    from .statistics import POOLED_COLUMNS, STATISTICS_COLUMNS, pooled_statistics, study_statistics
 
     study = read_study(study_dir)
     directory = study.directory
@@ -318,7 +319,10 @@ def write_study_report(study_dir: str | os.PathLike, *, maps: bool = True,
     organs, patients, methods = study.organs, study.patients, study.methods
     adaptive = adaptive_methods(study)
     summary = patient_summary(study)
-    stats = study_statistics(final_values(study), adaptive)
+    values = final_values(study)
+    stats = study_statistics(values, adaptive)
+    identity = {(r.patient, r.state, o): r.identity_rms_mm[o] for r in study.runs for o in organs}
+    pooled = pooled_statistics(values, identity, adaptive)
     names = _Names()
     notes = []
     with atomic_directory(directory / "figures", force=True, protect=[directory / "runs.csv"]) as tmp:
@@ -373,11 +377,13 @@ def write_study_report(study_dir: str | os.PathLike, *, maps: bool = True,
                 figures["maps"].append((name, f"{patient}, state {run.state}, run {run.run_id} ({run.optimizer}, "
                                               f"seed {run.seed}): blue 0 mm to red {vmax:.1f} mm"))
         stats_text = _csv_text(STATISTICS_COLUMNS, stats)
+        pooled_text = _csv_text(POOLED_COLUMNS, pooled)
         page = study_page(
             name=study.name, date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-            version=__version__, study=study, summary=summary, statistics=stats, adaptive=adaptive,
+            version=__version__, study=study, summary=summary, statistics=stats, pooled=pooled, adaptive=adaptive,
             figures={k: [("figures/" + n, c) for n, c in v] for k, v in figures.items()}, notes=notes)
     atomic_write_text(directory / "statistics.csv", stats_text)
+    atomic_write_text(directory / "statistics_pooled.csv", pooled_text)
     return atomic_write_text(directory / "report.html", page)
 
 
