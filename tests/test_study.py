@@ -145,6 +145,15 @@ def test_a_rerun_does_no_work(baseline, caplog):
     assert after == before  # no run file, not even the table, written again
 
 
+def test_a_rerun_completes_a_report_that_lacks_a_file(baseline):
+    """E.g. a report drawn by an older respfit, before statistics_pooled.csv existed."""
+    pooled = baseline.directory / "statistics_pooled.csv"
+    kept = pooled.read_text()
+    pooled.unlink()
+    again = run_study(load_study(baseline.directory.parent / "tiny.toml"), baseline.directory, resume=True)
+    assert again.ran == 0 and again.report == baseline.report and pooled.read_text() == kept
+
+
 def test_a_worker_killed_mid_study_loses_and_duplicates_no_run(baseline, bundles, tmp_path):
     from distributed import Client, LocalCluster
 

@@ -54,6 +54,10 @@ from ..study.table import ORGAN_COLUMNS, VIOLATION_COLUMNS
 
 log = logging.getLogger("respfit.report")
 
+#: The files a complete report leaves in the study folder, besides figures/ (a study
+#: rerun with nothing new keeps its report only when all of them are there).
+REPORT_FILES = ("report.html", "statistics.csv", "statistics_pooled.csv")
+
 
 
 @dataclass(frozen=True)
@@ -382,9 +386,10 @@ def write_study_report(study_dir: str | os.PathLike, *, maps: bool = True,
             name=study.name, date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             version=__version__, study=study, summary=summary, statistics=stats, pooled=pooled, adaptive=adaptive,
             figures={k: [("figures/" + n, c) for n, c in v] for k, v in figures.items()}, notes=notes)
-    atomic_write_text(directory / "statistics.csv", stats_text)
-    atomic_write_text(directory / "statistics_pooled.csv", pooled_text)
-    return atomic_write_text(directory / "report.html", page)
+    html, stats_csv, pooled_csv = (directory / name for name in REPORT_FILES)
+    atomic_write_text(stats_csv, stats_text)
+    atomic_write_text(pooled_csv, pooled_text)
+    return atomic_write_text(html, page)  # last: its presence says the report is complete
 
 
 def _csv_text(columns, rows) -> str:

@@ -205,14 +205,15 @@ def _record(spec: StudySpec, directory: Path, tasks, extra: dict) -> None:
 
 def _report(directory: Path, *, unchanged: bool = False) -> Path | None:
     html = directory / "report.html"
-    if unchanged and html.is_file():
-        log.info("report: %s is up to date", html)
-        return html
     try:
         from respfit.report import write_study_report
+        from respfit.report.study import REPORT_FILES
     except ImportError:
         log.info("report: skipped (this respfit has no respfit.report.write_study_report)")
         return None
+    if unchanged and all((directory / name).is_file() for name in REPORT_FILES):
+        log.info("report: %s is up to date", html)
+        return html
     try:
         path = write_study_report(directory)
     except Exception as exc:  # noqa: BLE001 - the runs and the table are complete whatever the report does
