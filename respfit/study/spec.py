@@ -402,7 +402,8 @@ def _optimizer(w: _Where, i: int, raw, budget: int, stopping: dict, fairness: bo
     if not fairness and fair != "own":
         fair, equal = "plain", False
     spec = OptimizerSpec(name=name, label=label, settings=settings, budget=own_budget, fair_fitness=fair,
-                         equal_evaluations=equal, deterministic=bool(instance.is_deterministic()), adaptive_fitness=bool(cls.adaptive_fitness))
+                         equal_evaluations=equal, deterministic=bool(instance.is_deterministic()),
+                         adaptive_fitness=bool(cls.adaptive_fitness))
     return spec, used
 
 
