@@ -112,6 +112,15 @@ def compare(adaptive, other) -> Comparison:
     return Comparison(MANN_WHITNEY, p, _direction(effect))
 
 
+def _with_holm(rows: list[dict]) -> list[dict]:
+    """``rows`` with ``p_holm`` (their ``p_value``s Holm-corrected together) and
+    ``significant`` (corrected p < :data:`ALPHA`; "" without a test)."""
+    for r, q in zip(rows, holm([r["p_value"] for r in rows])):
+        r["p_holm"] = float(q)
+        r["significant"] = "" if math.isnan(q) else bool(q < ALPHA)
+    return rows
+
+
 def _direction(effect: float) -> str:
     return "adaptive lower" if effect < 0 else "other lower" if effect > 0 else "equal"
 
@@ -151,11 +160,7 @@ def study_statistics(values: dict, adaptive_methods) -> list[dict]:
             c = compare(values[(patient, state, organ, m)], values[(patient, state, organ, method)])
             rows.append({**base, "role": "other", "compared_with": m, "test": c.test, "p_value": c.p,
                          "direction": c.direction})
-    corrected = holm([r["p_value"] for r in rows])
-    for r, q in zip(rows, corrected):
-        r["p_holm"] = float(q)
-        r["significant"] = "" if math.isnan(q) else bool(q < ALPHA)
-    return rows
+    return _with_holm(rows)
 
 
 POOLED_COLUMNS = ("organ", "method", "compared_with", "problems", "n", "adaptive_n", "median_ratio",
@@ -201,8 +206,4 @@ def pooled_statistics(values: dict, identity: dict, adaptive_methods) -> list[di
                              "adaptive_median_ratio": float(np.median(ratio[ref])),
                              "problems_adaptive_lower": int(lower), "test": c.test, "p_value": c.p,
                              "direction": c.direction})
-    corrected = holm([r["p_value"] for r in rows])
-    for r, q in zip(rows, corrected):
-        r["p_holm"] = float(q)
-        r["significant"] = "" if math.isnan(q) else bool(q < ALPHA)
-    return rows
+    return _with_holm(rows)
