@@ -63,15 +63,13 @@ def _flags(info) -> str:
 def run(args) -> int:
     import json
 
-    from ..errors import SettingsError
-    from ..optimizers import available_optimizers
+    from ..optimizers import available_optimizers, get_optimizer_class
 
     infos = available_optimizers()
     if args.name:
         chosen = [i for i in infos if i.name == args.name]
         if not chosen:
-            names = ", ".join(sorted({i.name for i in infos}))
-            raise SettingsError(f"unknown optimizer {args.name!r}; registered optimizers are: {names}")
+            get_optimizer_class(args.name)  # raises the registry's one message (close names, plugins)
         infos = tuple(chosen)
     if args.json:
         print(json.dumps([i.to_dict() for i in infos], indent=2, default=str))

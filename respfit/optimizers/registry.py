@@ -240,7 +240,8 @@ def get_optimizer_class(name: str, *, refresh: bool = False) -> type[Optimizer]:
         close = difflib.get_close_matches(str(name), list(found), n=1)
         raise SettingsError(
             f"unknown optimizer {name!r}" + (f" (did you mean {close[0]!r}?)" if close else "")
-            + f"; registered optimizers are: {', '.join(sorted(found))} (see `respfit optimizers`)"
+            + f"; registered optimizers are: {', '.join(sorted(found))} (see `respfit optimizers`); a plugin's "
+            "optimizers (e.g. cma, nsga2) are registered once its package is installed"
         )
     if len(entries) > 1:
         raise SettingsError(f"optimizer {name!r} cannot be chosen: " + _conflict_reason(name, entries))
