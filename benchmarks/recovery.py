@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from respfit.cli._common import parse_settings
 from respfit.fit import fit
 from respfit.model.parameters import DEFAULT_SPACE, NAMES, PARAMETERS, near_bounds
 from respfit.patient import load_patient
@@ -43,10 +44,6 @@ from respfit.problem import RespirationProblem
 
 RECOVERED = 0.05
 
-try:
-    from respfit.fit import parse_settings
-except ImportError:  # moved with the command-line helpers
-    from respfit.cli._common import parse_settings
 
 
 def displacement_errors(model, x_fit, x_true) -> dict[str, float]:
@@ -159,7 +156,6 @@ def main(argv=None):
         angles = np.degrees(np.arccos(np.clip(n_fit @ n_true, -1.0, 1.0)))
         print(f"plane normal (a, b, c) is a direction (its length does not matter): angle between fitted and true "
               f"normal {angles.mean():.1f} deg mean, {angles.min():.1f} to {angles.max():.1f} deg")
-        getattr(problem, "close", lambda: None)()
     finally:
         if tmp is not None:
             tmp.cleanup()

@@ -32,6 +32,7 @@ import numpy as np
 
 from respfit.fit import fit
 from respfit.model.parameters import near_bounds
+from respfit.patient import MANIFEST
 from respfit.phantom import make_phantom
 from respfit.prepare import prepare
 
@@ -51,7 +52,7 @@ def case_arg(text: str) -> tuple[str, float]:
 def make_bundle(root: Path, case: str, scale: float) -> Path:
     ph = root / f"phantom-{case}-{scale:g}"
     bundle = root / f"bundle-{case}-{scale:g}"
-    if not (bundle / "manifest.json").is_file():
+    if not (bundle / MANIFEST).is_file():  # --keep: an earlier run's bundle is reused
         make_phantom(ph, case=case, scale=scale, force=True)
         prepare([ph / "inhale.nii.gz", ph / "exhale.nii.gz"], bundle, workers=1, force=True)
     return bundle
@@ -67,8 +68,7 @@ def fit_reading(bundle: Path, reading: str, args, out: Path) -> dict:
 
 
 def sigma_medians(runs: list[dict]) -> dict[int, float]:
-    """Generation -> median over runs of that generation's median sigma (mean when
-    the history has no median)."""
+    """Generation -> median over runs of that generation's median sigma."""
     out = {}
     for g in GENERATIONS:
         vals = []
@@ -76,7 +76,7 @@ def sigma_medians(runs: list[dict]) -> dict[int, float]:
             h = [e for e in r["history"] if e["generation"] == g]
             if h:
                 q = (h[0].get("info") or {}).get("sigma_quantiles") or {}  # the optimiser's info, when recorded
-                value = q.get("median", h[0].get("sigma_median", h[0].get("sigma_mean")))
+                value = q.get("median")
                 if value is not None:
                     vals.append(value)
         if vals:

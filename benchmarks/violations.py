@@ -62,9 +62,6 @@ def main(argv=None):
             rows.append((v["violated_fraction"], v["max_mm"], v["rms_mm"], e1, e2, move))
             print(f"{path.name[:34]:<34} {r['seed']:>4} {100 * v['violated_fraction']:6.1f} {v['max_mm']:7.2f} "
                   f"{v['rms_mm']:7.3f}  {e1[0]:6.3f} {e2[0]:6.3f} {e1[1]:6.3f} {e2[1]:6.3f} {move:11.2f}")
-    for pair in problems.values():
-        for problem in pair:
-            getattr(problem, "close", lambda: None)()
     a = np.array([[r[0], r[1], r[2], r[3][0], r[4][0], r[3][1], r[4][1], r[5]] for r in rows])
     med = np.median(a, axis=0)
     print(f"{'median over ' + str(len(rows)) + ' optima':<39} {100 * med[0]:6.1f} {med[1]:7.2f} {med[2]:7.3f}  "

@@ -47,7 +47,7 @@ def run(args) -> int:
                        security=security, report=not args.no_report)
     say(f"study {spec.name}: {len(result.tasks)} runs ({result.ran} run now, {result.skipped} before) "
           f"in {result.wall_time_s:.0f} s")
-    det = [o.name for o in spec.optimizers if o.deterministic]
+    det = spec.deterministic_labels
     if det:
         say(f"deterministic, one run per problem: {', '.join(det)}")
     say(f"table: {result.runs_csv}")

@@ -152,8 +152,7 @@ def _client(*, scheduler: str | None, workers: int | None, security):
             where = f"{client.dashboard_link} (its pages need bokeh: pip install bokeh)"
         log.info("local Dask cluster: %d worker process(es) on 127.0.0.1; dashboard %s", n, where)
     else:
-        security = _check_cluster(scheduler=scheduler, workers=workers, security=security)
-        cluster = None
+        cluster = None  # scheduler and security were checked by run_study, before any file was written
         try:
             if scheduler.endswith(".json"):
                 client = Client(scheduler_file=scheduler, security=security, timeout="30s")
@@ -199,7 +198,7 @@ def _record(spec: StudySpec, directory: Path, tasks, extra: dict) -> None:
     atomic_write_json(directory / STUDY_FILE, {
         "format": STUDY_FORMAT, "respfit_version": __version__, "study_file": str(spec.source),
         "study_file_text": spec.source.read_text(encoding="utf-8"), "spec": spec.to_dict(),
-        "deterministic_optimizers": [o.label for o in spec.optimizers if o.deterministic],
+        "deterministic_optimizers": spec.deterministic_labels,
         "runs": [t.run_id for t in tasks], **extra})
 
 
@@ -266,9 +265,8 @@ def run_study(study: str | os.PathLike | StudySpec, output: str | os.PathLike | 
     planned = sum(len(v) for v in tasks_by_patient.values())
     if finished:
         log.info("%s: %d of %d planned runs finished before; kept", directory, len(finished), planned)
-    for o in spec.optimizers:
-        if o.deterministic:
-            log.info("%s is deterministic: one run per problem (seed %d), not one per seed", o.label, spec.seeds[0])
+    for label in spec.deterministic_labels:
+        log.info("%s is deterministic: one run per problem (seed %d), not one per seed", label, spec.seeds[0])
     n_workers = 0
     peak, task_time = {}, {}
     if to_prepare or len(finished) < planned:

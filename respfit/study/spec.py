@@ -167,6 +167,11 @@ class StudySpec:
     model: dict
     cluster: ClusterSpec
 
+    @property
+    def deterministic_labels(self) -> list[str]:
+        """The methods that run once per problem (their optimiser is deterministic)."""
+        return [o.label for o in self.optimizers if o.deterministic]
+
     def optimizer(self, label: str) -> OptimizerSpec:
         """The declared method with this label."""
         return next(o for o in self.optimizers if o.label == label)
@@ -237,13 +242,13 @@ def _states(w: _Where, key: str, value) -> tuple[str, ...] | None:
     raise w.error(key, f'expected "all" or a non-empty list of state names, got {value!r}')
 
 
-def _path(w: _Where, key: str, value, base: Path, *, must_exist: bool = True) -> Path:
+def _path(w: _Where, key: str, value, base: Path) -> Path:
     text = _string(w, key, value)
     p = Path(os.path.expanduser(text))
     p = p if p.is_absolute() else base / p
-    if must_exist and not p.exists():
+    if not p.exists():
         raise w.error(key, f"{p} does not exist")
-    return p.resolve() if p.exists() else p
+    return p.resolve()
 
 
 def _seeds(w: _Where, value) -> tuple[int, ...]:
