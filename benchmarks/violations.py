@@ -7,8 +7,8 @@ exist; ``benchmarks/stress_mutation.py --keep DIR`` and ``benchmarks/recovery.py
 --keep DIR`` leave them), at the run's best parameters:
 
 - the share of links (both organs) violated by more than ``--tolerance`` mm, the
-  largest violation and the RMS over all links (the penalty of
-  :func:`respfit.model.violations.violation_penalty`), in mm;
+  largest violation and the RMS over all links
+  (:func:`respfit.model.violations.link_violations`), in mm;
 - the E_RMS per organ with the default solver (10 spreading, 16 relaxation sweeps)
   and with both counts doubled (20, 32), and the largest vertex displacement between
   the two simulations: whether the optimum is a property of the model or of where

@@ -151,8 +151,9 @@ def _check_request(bundle, output, *, runs, seed, budget, workers, alpha, progre
     ModelSettings.from_mapping(model_settings)
     if not isinstance(field_of_view, bool):
         raise InputError(f"field_of_view: expected True or False, got {field_of_view!r}")
-    if isinstance(violation_penalty, bool) or not isinstance(violation_penalty, (int, float)) \
-            or not (math.isfinite(violation_penalty) and violation_penalty >= 0):
+    from .problem import is_violation_penalty
+
+    if not is_violation_penalty(violation_penalty):
         raise InputError(f"--violation-penalty: expected a number >= 0 (mm of objective per mm of link "
                          f"violation), got {violation_penalty!r}")
     return output

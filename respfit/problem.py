@@ -29,6 +29,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -36,7 +37,7 @@ import numpy as np
 from .errors import BundleError, InputError, SettingsError
 from .field_of_view import FieldOfView
 from .metrics import SurfaceMetric
-from .model.violations import link_residuals, link_violations
+from .model.violations import link_residuals, link_violations, rms_mm
 from .optimizers.fitness import DEFAULT_ALPHA, AdaptiveWeightedSum, WeightedSum
 from .patient import Patient
 
@@ -151,7 +152,7 @@ class ProblemSpec:
         if data.get("ranges") is not None:
             data["ranges"] = {k: tuple(v) for k, v in data["ranges"].items()}
         penalty = data.get("violation_penalty", 0.0)
-        if isinstance(penalty, bool) or not isinstance(penalty, (int, float)) or not penalty >= 0:
+        if not is_violation_penalty(penalty):
             raise InputError(f"{source}: violation_penalty: expected a number >= 0, got {penalty!r}")
         if not isinstance(data.get("field_of_view", True), bool):
             raise InputError(f"{source}: field_of_view: expected true or false, got {data['field_of_view']!r}")
@@ -228,8 +229,7 @@ class RespirationProblem:
             raise InputError(f"patient: expected a loaded bundle (respfit.load_patient(path)), got {type(patient).__name__}")
         ModelSettings.from_mapping(model_settings)
         patient.check_target_state(state)
-        if isinstance(violation_penalty, bool) or not isinstance(violation_penalty, (int, float)) \
-                or not (np.isfinite(violation_penalty) and violation_penalty >= 0):
+        if not is_violation_penalty(violation_penalty):
             raise SettingsError(f"violation_penalty: expected a number >= 0 (mm of objective per mm of link "
                                 f"violation), got {violation_penalty!r}")
         if not isinstance(field_of_view, bool):
@@ -276,7 +276,7 @@ class RespirationProblem:
             return np.array([self.metrics[o].rms(surfaces[o]) for o in self.objective_names])
         sim = self.model.run(np.asarray(params, dtype=np.float64))
         residuals = link_residuals(self.model, params, sim)
-        return np.array([self.metrics[o].rms(sim.surfaces[o]) + self.violation_penalty * _rms(residuals.get(o))
+        return np.array([self.metrics[o].rms(sim.surfaces[o]) + self.violation_penalty * rms_mm(residuals.get(o))
                          for o in self.objective_names])
 
     def errors_of_rows(self, X: np.ndarray) -> np.ndarray:
@@ -356,10 +356,9 @@ class RespirationProblem:
         return f"RespirationProblem({self.name!r}, objectives={list(self.objective_names)})"
 
 
-def _rms(values) -> float:
-    if values is None or len(values) == 0:
-        return 0.0
-    return float(np.sqrt(np.mean(np.square(values))))
+def is_violation_penalty(value) -> bool:
+    """Whether ``value`` is a valid violation penalty lambda: a finite number >= 0."""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and value >= 0
 
 
 def _scalarization_record(given: dict | None, scal, names) -> dict:

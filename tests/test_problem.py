@@ -202,3 +202,6 @@ def test_a_violation_penalty_adds_each_organs_link_violation(toy_bundle, problem
     assert 0 <= d["violated_fraction"] <= 1 and d["links"] == len(residuals[worst])
     with pytest.raises(SettingsError, match="violation_penalty"):
         RespirationProblem(toy_bundle, "exhale", violation_penalty=-1)
+    for bad in (float("inf"), -0.5, True, "1"):  # one rule for the spec read back from a result, too
+        with pytest.raises(InputError, match="violation_penalty: expected a number >= 0"):
+            ProblemSpec.from_dict({**penalised.spec.to_dict(), "violation_penalty": bad})

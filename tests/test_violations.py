@@ -8,7 +8,7 @@ import pytest
 from respfit.errors import InputError
 from respfit.model.parameters import DEFAULT_SPACE, INDEX
 from respfit.model.respiration import RespirationModel
-from respfit.model.violations import link_residuals, link_violations, violation_penalty
+from respfit.model.violations import link_residuals, link_violations, rms_mm
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +28,7 @@ def test_no_motion_violates_nothing(model):
     v = link_violations(model, x)
     assert v["all"] == {"links": sum(g.n_links for g in model.graphs.values()), "violated_fraction": 0.0,
                         "max_mm": 0.0, "rms_mm": 0.0}
-    assert violation_penalty(model, x) == 0.0
+    assert rms_mm(link_residuals(model, x)["liver"]) == 0.0 and rms_mm([]) == rms_mm(None) == 0.0
 
 
 def test_largest_violation_is_the_solvers_residual(model):
@@ -46,8 +46,9 @@ def test_largest_violation_is_the_solvers_residual(model):
         assert v[organ]["violated_fraction"] * graph.n_links >= d["violated_links"]
     assert v["diaphragm"]["max_mm"] > 1.0 and 0.0 < v["all"]["violated_fraction"] < 1.0
     r = np.concatenate([res["liver"], res["diaphragm"]])
-    assert violation_penalty(model, x, sim) == pytest.approx(np.sqrt(np.mean(r ** 2)), rel=1e-12)
-    assert violation_penalty(model, x) == violation_penalty(model, x, sim)  # runs the same simulation itself
+    assert v["all"]["rms_mm"] == pytest.approx(np.sqrt(np.mean(r ** 2)), rel=1e-12)
+    assert rms_mm(res["liver"]) == v["liver"]["rms_mm"]  # the penalty's per-organ term
+    assert link_violations(model, x) == link_violations(model, x, sim)  # runs the same simulation itself
 
 
 def test_bad_input(model):

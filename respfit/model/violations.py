@@ -5,7 +5,7 @@ A fitted parameter set is a simulation the model *reached*, not necessarily one 
 rib-fixed one, attached liver nodes that the diaphragm pulls apart) the solve spreads
 the conflict over the links and reports the residual (docs/method.md section 3,
 **Decision (well-posedness)**). This module measures that residual over every link of
-both organs, for results and for a penalty a fitness may add.
+both organs, for results and for the penalty a fitness may add (``rms_mm`` per organ).
 
 Per link ``(a, b)`` with rest length ``L`` and direction ``u`` the violation is the
 distance (mm) from the current offset ``x_b - x_a`` to its allowed cylinder
@@ -21,7 +21,7 @@ from ..errors import InputError
 from . import chainmail as cm
 from .parameters import INDEX
 
-__all__ = ["DEFAULT_TOLERANCE_MM", "link_residuals", "link_violations", "violation_penalty"]
+__all__ = ["DEFAULT_TOLERANCE_MM", "link_residuals", "link_violations", "rms_mm"]
 
 #: A link violated by at most this (mm) counts as within its limits: the relaxation's
 #: stated feasible tolerance (``chainmail.FEASIBLE_TOLERANCE_MM``).
@@ -67,16 +67,16 @@ def link_violations(model, params, simulation=None, *, tolerance_mm: float = DEF
     return out
 
 
-def violation_penalty(model, params, simulation=None) -> float:
-    """The RMS (mm) of the link violations over every link of both organs: a penalty
-    in the fitness's own units that a setting can add to it (0 when every link is
-    within its limits)."""
-    res = link_residuals(model, params, simulation)
-    r = np.concatenate(list(res.values()))
-    return float(np.sqrt(np.mean(r * r))) if r.size else 0.0
+def rms_mm(residuals) -> float:
+    """The RMS (mm) of ``(k,)`` link violations; 0 for none (or None): the violation
+    penalty's per-organ term (:class:`respfit.problem.RespirationProblem`)."""
+    if residuals is None or len(residuals) == 0:
+        return 0.0
+    r = np.asarray(residuals, dtype=np.float64)
+    return float(np.sqrt(np.mean(r * r)))
 
 
 def _summary(r: np.ndarray, tol: float) -> dict:
     n = int(r.size)
     return {"links": n, "violated_fraction": float(np.count_nonzero(r > tol) / n) if n else 0.0,
-            "max_mm": float(r.max()) if n else 0.0, "rms_mm": float(np.sqrt(np.mean(r * r))) if n else 0.0}
+            "max_mm": float(r.max()) if n else 0.0, "rms_mm": rms_mm(r)}
