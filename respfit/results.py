@@ -77,15 +77,6 @@ def progress_text(record, objective_names, budget: int | None = None) -> str:
     return f"gen {record.generation}: {count} evaluations, best E_RMS {errors}" + (f"; {info}" if info else "")
 
 
-def near_bounds(x, space) -> list[dict]:
-    """The best parameters within 1% of their range's width of a bound (the ranges, not
-    the data, may have decided them): ``[{name, value, unit, bound, bound_value,
-    distance}]``."""
-    from .model.parameters import near_bounds as _near
-
-    return _near(np.asarray(x, dtype=float), space)
-
-
 def named_params(x) -> dict:
     """Parameter vector ``(15,)`` -> ``{name: {value, unit, symbol}}``."""
     from .model.parameters import PARAMETERS
@@ -97,6 +88,8 @@ def named_params(x) -> dict:
 def run_record(*, state: str, run: int, seed: int, res, problem, identity: dict, wall: float) -> dict:
     """The record of one finished run: best parameters, per-organ errors at the best and
     with no motion, the problem spec, the weights and the convergence history."""
+    from .model.parameters import near_bounds
+
     names = problem.objective_names
     best = problem.report(res.x)
     diag = {o: best[o].pop("diagnostics") for o in best}
@@ -109,7 +102,7 @@ def run_record(*, state: str, run: int, seed: int, res, problem, identity: dict,
         "best_fitness": float(res.fitness), "best_vector": [float(v) for v in res.x],
         "best_params": named_params(res.x),
         "best": best, "identity": identity, "diagnostics_at_best": diag,
-        "near_bounds": near_bounds(res.x, problem.space),
+        "near_bounds": near_bounds(res.x, problem.space),  # within 1% of a bound: the range, not the data, decided
         "weights_final": None if res.weights is None else by_organ(res.weights, names),
         "history": _monotone(history_entry(r, names) for r in res.history),
         "front": None if front is None else [
