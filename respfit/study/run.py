@@ -257,10 +257,12 @@ def run_study(study: str | os.PathLike | StudySpec, output: str | os.PathLike | 
         else:
             tasks_by_patient[patient.name] = _plan(spec, patient, loaded, directory)
     finished: dict[str, dict] = {}
+    read: dict[str, dict] = {}  # run_id -> its result file, read once
     for tasks in tasks_by_patient.values():
         for t in tasks:
             done = finished_run(t)
             if done is not None:
+                read[t.run_id] = done
                 finished[t.run_id] = done["runs"][0]
     planned = sum(len(v) for v in tasks_by_patient.values())
     if finished:
@@ -287,7 +289,7 @@ def run_study(study: str | os.PathLike | StudySpec, output: str | os.PathLike | 
     else:
         log.info("%s: every run is finished; nothing to do", directory)
     tasks = [t for p in spec.patients for t in tasks_by_patient[p.name]]
-    results = [finished_run(t) for t in tasks]
+    results = [read[t.run_id] if t.run_id in read else finished_run(t) for t in tasks]  # new runs: read now
     missing = [t.run_id for t, r in zip(tasks, results) if r is None]
     if missing:  # pragma: no cover - every run finished or raised above
         raise StudyError(f"runs without a result file: {', '.join(missing[:5])}")
