@@ -28,11 +28,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from _work import work_dir
 
 from respfit.cli._common import parse_settings
 from respfit.fit import fit
@@ -90,14 +90,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     settings = parse_settings(args.optimizer, args.settings)
     settings.setdefault("population_size", args.population)
-    tmp = None
-    if args.keep is None:
-        tmp = tempfile.TemporaryDirectory(prefix="respfit-bench-recovery-")
-        root = Path(tmp.name)
-    else:
-        root = args.keep
-        root.mkdir(parents=True, exist_ok=True)
-    try:
+    with work_dir(args.keep, "respfit-bench-recovery-") as root:
         t0 = time.perf_counter()
         ph = make_phantom(root / "phantom", case=args.case, scale=args.scale, motion="model", force=True)
         truth = ph.truth
@@ -156,9 +149,6 @@ def main(argv=None):
         angles = np.degrees(np.arccos(np.clip(n_fit @ n_true, -1.0, 1.0)))
         print(f"plane normal (a, b, c) is a direction (its length does not matter): angle between fitted and true "
               f"normal {angles.mean():.1f} deg mean, {angles.min():.1f} to {angles.max():.1f} deg")
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
     sys.stdout.flush()
 
 

@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from _work import work_dir
 
 from respfit.fit import fit
 from respfit.model.parameters import near_bounds
@@ -95,17 +95,10 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--keep", type=Path, default=None, help="keep phantoms, bundles and results in this folder")
     args = ap.parse_args(argv)
-    tmp = None
-    if args.keep is None:
-        tmp = tempfile.TemporaryDirectory(prefix="respfit-bench-stress-")
-        root = Path(tmp.name)
-    else:
-        root = args.keep
-        root.mkdir(parents=True, exist_ok=True)
     print(f"population {args.population}, budget {args.budget}, seeds 0..{args.seeds - 1}, workers {args.workers}; "
           f"cases {', '.join(f'{c} at scale {s:g}' for c, s in args.cases)}")
     rows = []
-    try:
+    with work_dir(args.keep, "respfit-bench-stress-") as root:
         for case, scale in args.cases:
             bundle = make_bundle(root, case, scale)
             for reading in args.readings:
@@ -122,9 +115,6 @@ def main(argv=None):
                 rows.append((case, scale, reading, e_d, e_l, np.mean([r["evaluations"] for r in runs]),
                              sigma_medians(runs), near, runs[0]["identity"]))
                 print(f"  {case}:{scale:g} {reading}: {wall:.0f} s", file=sys.stderr, flush=True)
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
 
     def sd(v):
         return float(v.std(ddof=1)) if len(v) > 1 else 0.0
