@@ -332,6 +332,25 @@ class RespirationProblem:
         rep = self.identity_report()
         return np.array([rep[o]["rms_mm"] for o in self.objective_names])
 
+    def with_model_settings(self, overrides: dict) -> "RespirationProblem":
+        """This problem with the model's settings ``overrides`` (e.g. ``{"membership":
+        "smooth", "ramp_mm": 4.0}``) merged over its own: the same patient, targets,
+        metrics, scalarisation and evaluator, the model's patient-only geometry shared
+        (a staged fit's stages, :mod:`respfit.optimizers.staged`)."""
+        import copy
+        import dataclasses
+
+        from .model.respiration import ModelSettings
+
+        merged = {**self.spec.model_settings, **dict(overrides)}
+        variant = object.__new__(type(self))  # not copy.copy: a problem refuses to pickle
+        variant.__dict__.update(self.__dict__)
+        variant.model = copy.copy(self.model)
+        variant.model.settings = ModelSettings.from_mapping(merged)
+        variant.spec = dataclasses.replace(self.spec, model_settings=merged)
+        variant.evaluations = 0
+        return variant
+
     # -- batches -------------------------------------------------------------------
 
     def evaluate(self, X) -> np.ndarray:

@@ -612,6 +612,13 @@ class Optimizer:
     def close(self) -> None:
         """Release resources (threads); the optimiser cannot be asked again. Override."""
 
+    def model_overrides(self) -> dict | None:
+        """Model settings for the batch the last :meth:`ask` returned (a staged
+        optimiser's current stage, :mod:`respfit.optimizers.staged`), which the driver
+        evaluates on ``objective.with_model_settings(overrides)``; None (the default):
+        the objective as given. Override."""
+        return None
+
     # -- hooks for implementations ---------------------------------------------
 
     def _setup(self) -> None:

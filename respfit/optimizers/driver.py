@@ -426,9 +426,37 @@ def _stop_reason(state: RunState) -> str | None:
     return None
 
 
+class _Variants:
+    """The objective, and its variants under the model settings an optimiser's stage asks
+    for (:meth:`Optimizer.model_overrides`), each built once. An objective without
+    ``with_model_settings`` (a plain function) has no model settings: every batch is
+    evaluated on it as it is, which is logged once."""
+
+    def __init__(self, objective):
+        self.objective = objective
+        self._made: dict = {}
+        self._warned = False
+
+    def get(self, overrides: dict | None, owner: str):
+        if not overrides:
+            return self.objective
+        make = getattr(self.objective, "with_model_settings", None)
+        if make is None:
+            if not self._warned:
+                self._warned = True
+                log.warning("%s asks for the model settings %s for some batches; objective %r has none, so they "
+                            "are evaluated on it as it is", owner, overrides, _objective_name(self.objective))
+            return self.objective
+        key = repr(sorted(overrides.items()))
+        if key not in self._made:
+            self._made[key] = make(overrides)
+        return self._made[key]
+
+
 def _drive(state: RunState, objective, callbacks: Iterable[Callable]) -> OptimizeResult:
     opt = state.optimizer
     callbacks = tuple(callbacks)
+    variants = _Variants(objective)
     t_start = time.perf_counter()
     t_obj = 0.0
     try:
@@ -438,8 +466,9 @@ def _drive(state: RunState, objective, callbacks: Iterable[Callable]) -> Optimiz
                 state.stop_reason = reason
                 break
             X = opt.ask(max_n=state.budget - opt.evaluations)
+            target = variants.get(opt.model_overrides(), opt.label())
             t0 = time.perf_counter()
-            F = objective.evaluate(X)
+            F = target.evaluate(X)
             t_obj += time.perf_counter() - t0
             before = opt.evaluations
             opt.tell(X, F)
