@@ -8,8 +8,8 @@ from respfit.testing import parametrize_with_checks
 BUILTINS = sorted(info.name for info in available_optimizers() if info.package == "respfit")
 
 
-def test_the_five_builtins_are_registered():
-    assert BUILTINS == ["adaptive-ea", "basic-ga", "nelder-mead", "powell", "random-search"]
+def test_the_builtins_are_registered():
+    assert BUILTINS == ["adaptive-ea", "basic-ga", "nelder-mead", "powell", "random-search", "staged-cma"]
 
 
 @parametrize_with_checks(BUILTINS)

@@ -66,6 +66,7 @@ _BUILTINS = {
     "random-search": "respfit.optimizers.random_search:RandomSearch",
     "nelder-mead": "respfit.optimizers.scipy_methods:NelderMead",
     "powell": "respfit.optimizers.scipy_methods:Powell",
+    "staged-cma": "respfit.optimizers.staged:StagedCMA",
 }
 
 

@@ -1,0 +1,155 @@
+"""The staged fit (respfit.optimizers.staged): CMA-ES stages on model settings that the
+driver applies, the best reported on the problem's own model, what ran recorded."""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+from respfit.errors import SettingsError
+from respfit.optimizers import FunctionObjective, WeightedSum, get_optimizer, optimize, resume, run
+from respfit.optimizers.staged import NormalAngles, parse_ramps, stage_summary
+from respfit.testing import parametrize_with_checks
+
+
+class ModelObjective:
+    """An objective whose model has settings: a smooth variant (``ramp_mm``) is the hard
+    function plus a known offset, so which model scored a batch is visible in its values.
+    Records the settings every batch was evaluated with."""
+
+    def __init__(self, settings=None, log=None):
+        self.settings = dict(settings or {})
+        self.log = [] if log is None else log
+        self.bounds = np.array([(-1.0, 1.0)] * 4)
+        self.n_objectives = 2
+        self.scalarization = WeightedSum([0.5, 0.5])
+        self.name = "model-objective"
+
+    def with_model_settings(self, overrides):
+        return ModelObjective({**self.settings, **overrides}, self.log)
+
+    def evaluate(self, X):
+        self.log.append((self.settings.get("membership", "hard"), self.settings.get("ramp_mm"), len(X)))
+        base = np.floor(((X - 0.2) ** 2).sum(axis=1) * 50) / 50  # stepped, like the hard sets
+        offset = 10.0 if self.settings.get("membership") == "smooth" else 0.0
+        return np.stack([base + offset, base + 0.1 + offset], axis=1)
+
+
+def test_ramps_are_read_widest_first_and_bad_ones_are_errors():
+    assert parse_ramps("8,2") == (8.0, 2.0) and parse_ramps(" 4 ") == (4.0,)
+    assert parse_ramps("none") == () == parse_ramps("")
+    with pytest.raises(SettingsError, match="ramps: 'x'"):
+        parse_ramps("8,x")
+    with pytest.raises(SettingsError, match="must be a number > 0"):
+        get_optimizer("staged-cma", ramps="4,0").validated_settings()
+
+
+def test_stages_run_in_order_on_their_model_settings_and_the_best_is_from_the_own_model():
+    log = []
+    obj = ModelObjective(log=log)
+    res = run(get_optimizer("staged-cma", ramps="8,2", stall_generations=3, stage_budget=0.1, restarts=0),
+              obj, budget=3000, seed=1)
+    kinds = [k for k, _, _ in log]
+    first_hard = kinds.index("hard")
+    assert set(kinds[:first_hard]) == {"smooth"} and set(kinds[first_hard:]) == {"hard"}
+    ramps = [r for k, r, _ in log if k == "smooth"]
+    assert ramps[0] == 8.0 and ramps[-1] == 2.0 and ramps == sorted(ramps, reverse=True)
+    assert res.objectives[0] < 10.0  # scored on the own model, not on the offset smooth one
+    assert res.stop_reason.startswith("converged: the plan ended")
+    stages = [r.info["stage_kind"] for r in res.history]
+    assert stages[0] == "smooth" and stages[-1] == "own"
+    # every stage but the first scores the previous stage's best again: one extra row
+    first_batch_of_stage = [n for (k, r, n), prev in zip(log[1:], log[:-1]) if (k, r) != prev[:2]]
+    assert first_batch_of_stage and all(n == res.history[0].batch + 1 for n in first_batch_of_stage)
+
+
+def test_a_stage_summary_says_what_ran_stage_by_stage():
+    from respfit.results import history_entry
+
+    res = run(get_optimizer("staged-cma", ramps="4", stall_generations=3, restarts=1), ModelObjective(),
+              budget=4000, seed=2)
+    summary = stage_summary([history_entry(r, ("a", "b")) for r in res.history])
+    assert [(s["kind"], s["ramp_mm"], s["restart"]) for s in summary][:4] == [
+        ("smooth", 4.0, 0), ("own", None, 0), ("smooth", 4.0, 1), ("own", None, 1)]
+    assert summary[0]["start_evaluations"] == 0
+    assert all(a["end_evaluations"] == b["start_evaluations"] for a, b in zip(summary, summary[1:]))
+    assert all(s["ended"] for s in summary[:-1])
+    json.dumps(summary)
+    other = optimize(lambda x: float((x ** 2).sum()), [(-1, 1)] * 2, "basic-ga", budget=200, seed=0)
+    assert stage_summary([history_entry(r, ("a",)) for r in other.history]) == []
+
+
+def test_restarts_grow_the_population_and_keep_the_best_of_all_plans():
+    res = run(get_optimizer("staged-cma", ramps="none", stall_generations=5, restarts=2, population_size=6),
+              ModelObjective(), budget=20_000, seed=3)
+    pops = {}
+    for r in res.history:
+        pops.setdefault(r.info["restart"], r.info["popsize"])
+    assert pops == {0: 6, 1: 12, 2: 24}
+    assert res.fitness == min(r.best_fitness for r in res.history)
+
+
+def test_polish_runs_a_small_step_cma_from_the_best_on_the_own_model():
+    res = run(get_optimizer("staged-cma", ramps="4", polish_sigma=0.01, stall_generations=4, restarts=0),
+              ModelObjective(), budget=5000, seed=4)
+    polish = [r for r in res.history if r.info["stage_kind"] == "polish"]
+    assert polish and polish[0].info["sigma"] < 0.02
+
+
+def test_a_plain_function_is_evaluated_as_it_is_and_the_driver_says_so(caplog):
+    with caplog.at_level("WARNING", logger="respfit.optimizers"):
+        res = optimize(lambda X: ((X - 0.3) ** 2).sum(axis=1), [(-1, 1)] * 5, "staged-cma", budget=3000, seed=0,
+                       vectorized=True)
+    assert res.fitness < 1e-4
+    assert "has none, so they are evaluated on it as it is" in caplog.text
+
+
+def test_one_seed_one_result_and_a_pickled_run_resumes_to_it():
+    full = run(get_optimizer("staged-cma", stall_generations=4, restarts=1), ModelObjective(), budget=2500, seed=5)
+    again = run(get_optimizer("staged-cma", stall_generations=4, restarts=1), ModelObjective(), budget=2500, seed=5)
+    assert np.array_equal(full.x, again.x) and full.history == again.history
+    saved = {}
+
+    def keep(state, record):
+        if record.generation == 40:
+            saved["state"] = pickle.dumps(state)
+            return True
+
+    run(get_optimizer("staged-cma", stall_generations=4, restarts=1), ModelObjective(), budget=2500, seed=5,
+        callbacks=[keep])
+    resumed = resume(pickle.loads(saved["state"]), ModelObjective())
+    assert np.array_equal(resumed.x, full.x) and resumed.history == full.history
+
+
+def test_normal_angles_map_to_unit_normals_and_back():
+    from respfit.model.parameters import DEFAULT_SPACE, INDEX
+
+    chart = NormalAngles(DEFAULT_SPACE.bounds)
+    rng = np.random.default_rng(0)
+    Z = rng.uniform(0.05, 0.95, size=(200, 14))
+    U = chart.to_u(Z)
+    X = DEFAULT_SPACE.from_unit(U)
+    n = X[:, [INDEX["plane_a"], INDEX["plane_b"], INDEX["plane_c"]]]
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    assert np.allclose(chart.to_z(U), Z, atol=1e-12)
+    up = chart.to_u(np.full((1, 14), 0.5) * [[1, 1.5] + [1] * 12])  # theta = pi/2, phi = pi/2: +z
+    assert np.allclose(DEFAULT_SPACE.from_unit(up)[0, [INDEX["plane_a"], INDEX["plane_b"], INDEX["plane_c"]]],
+                       [0, 0, 1], atol=1e-12)
+    with pytest.raises(SettingsError, match="15 respiration parameters"):
+        NormalAngles(np.array([(0.0, 1.0)] * 4))
+
+
+def test_normal_angles_search_14_dimensions_and_ask_for_15():
+    obj = FunctionObjective(lambda X: ((X - 0.25) ** 2).sum(axis=1), [(-1, 1)] * 15, vectorized=True)
+    opt = get_optimizer("staged-cma", ramps="none", parametrization="normal-angles")
+    res = run(opt, obj, budget=600, seed=0)
+    assert res.x.shape == (15,) and res.history[0].info["popsize"] == 4 + int(3 * np.log(14))
+
+
+@parametrize_with_checks([("staged-cma", {}), ("staged-cma", {"ramps": "none", "polish_sigma": 0.02,
+                                                              "population_size": 8})])
+def test_conformance(optimizer, check):
+    check(optimizer)
