@@ -22,6 +22,8 @@ A study file, with every key (see docs/study.md)::
     [[patients]]
     name = "A"                     # optional; default: case / folder name
     phantom = { case = "A", scale = 0.35, seed = 0 }   # or bundle = "DIR", or labels = [...]
+    # phantom = { case = "A", motion = "model", draw = 3 }: moved by the model at the
+    # true parameters of draw 3 (or params = "FILE": a parameter file)
     states = "all"                 # optional: this patient's own target states
     prepare = { target_vertices = 2000 }               # optional: respfit.prepare.PrepareSettings
 
@@ -83,7 +85,7 @@ _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _TOP = ("name", "description", "states", "seeds", "budget", "stopping", "fairness", "model", "patients",
         "optimizers", "cluster")
 _PATIENT = ("name", "phantom", "bundle", "labels", "label_map", "reference", "states", "prepare")
-_PHANTOM = ("case", "scale", "seed", "label_noise", "phases")
+_PHANTOM = ("case", "scale", "seed", "label_noise", "phases", "motion", "draw", "params")
 _OPTIMIZER = ("name", "label", "settings", "budget")
 _FAIRNESS = ("reference", "pairing", "enabled")
 _CLUSTER = ("scheduler", "tls_ca_file", "tls_cert", "tls_key")
@@ -264,6 +266,40 @@ def _seeds(w: _Where, value) -> tuple[int, ...]:
     return tuple(range(int(value)))
 
 
+def _phantom_motion(w: _Where, key: str, phantom: dict, base: Path) -> dict:
+    """A phantom's options as make_phantom takes them: ``motion`` checked, and for
+    ``motion = "model"`` the true parameters of ``draw = K``
+    (:func:`respfit.phantom.draws.draw_true_parameters`) or ``params = "FILE"`` (a
+    parameter file) as ``model_params`` (name -> value)."""
+    from ..phantom import MOTIONS
+
+    motion = phantom.get("motion", "analytic")
+    if motion not in MOTIONS:
+        raise w.error(f"{key}.motion", f"got {motion!r}; expected one of {', '.join(MOTIONS)}")
+    given = [k for k in ("draw", "params") if k in phantom]
+    if len(given) > 1:
+        raise w.error(key, "give draw = K or params = \"FILE\", not both: they are two sources of the true parameters")
+    if not given:
+        return phantom
+    if motion != "model":
+        raise w.error(f"{key}.{given[0]}", f"true parameters are for motion = \"model\"; this phantom's motion is {motion!r}")
+    out = {k: v for k, v in phantom.items() if k not in given}
+    try:
+        if "draw" in phantom:
+            from ..phantom.draws import draw_true_parameters
+
+            values = draw_true_parameters(phantom["draw"])
+        else:
+            from ..model.parameters import DEFAULT_SPACE, load_params
+
+            values = DEFAULT_SPACE.to_dict(load_params(_path(w, f"{key}.params", phantom["params"], base),
+                                                       within_ranges=True))
+    except RespfitError as exc:
+        raise w.error(f"{key}.{given[0]}", str(exc)) from None
+    out["model_params"] = values
+    return out
+
+
 def _patient(w: _Where, i: int, raw, base: Path, states_default) -> PatientSpec:
     key = f"patients[{i}]"
     raw = _table(w, key, raw, optional=False)
@@ -279,9 +315,9 @@ def _patient(w: _Where, i: int, raw, base: Path, states_default) -> PatientSpec:
 
         ph = _table(w, f"{key}.phantom", raw["phantom"], optional=False)
         w.unknown(f"{key}.phantom", ph, _PHANTOM)
-        phantom = {"case": "A", "scale": 1.0, "seed": 0, **ph}
-        try:
-            made = Phantom(**phantom)  # validates case, scale, seed, ... (cheap: no voxels)
+        phantom = _phantom_motion(w, f"{key}.phantom", {"case": "A", "scale": 1.0, "seed": 0, **ph}, base)
+        try:  # validates case, scale, seed, ... (cheap: no voxels, and no model for motion "model")
+            made = Phantom(**{k: v for k, v in phantom.items() if k not in ("motion", "model_params")})
         except RespfitError as exc:
             raise w.error(f"{key}.phantom", str(exc)) from None
         phantom_states = made.states
