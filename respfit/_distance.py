@@ -3,7 +3,7 @@
 Private to :mod:`respfit.metrics`, which validates every input before calling here.
 All kernels are single-threaded (the fitting problem parallelises over candidates
 with processes) and visit points and candidates in a fixed order, so results are
-bit-identical from run to run. Declared with :func:`respfit._numba.kernel` (``njit`` with
+bit-identical from run to run. Declared with :func:`respfit._jit.kernel` (``njit`` with
 ``cache=True``, cached in the user's cache folder), so numba compiles once per machine.
 
 Triangle table ``tri`` : (m, 12) float64, per triangle ``a`` (3), ``ab = b - a`` (3),
@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._numba import kernel
+from ._jit import kernel
 
 #: bound on |g' - g| for the 8-bit gradient g' of a unit vector g: sqrt(3) * 0.5 / 127
 #: = 0.00682, plus the float32 rounding of g before quantisation

@@ -35,7 +35,7 @@ def demo(out_dir: str | os.PathLike = "respfit-demo", *, force: bool = False, wo
     """Run the demo into ``out_dir``; return the summary text and the files written."""
     import shutil
 
-    from ._numba import warm_up
+    from .warmup import warm_up
     from .fit import fit
     from .phantom import make_phantom
     from .prepare import prepare

@@ -248,7 +248,7 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
                       "capabilities": _capabilities(opt_cls)},
         "budget": int(budget), "seed": int(seed), "runs_per_state": int(runs), "workers": n_workers, "runs": [],
     }
-    from ._numba import warm_up
+    from .warmup import warm_up
 
     warm_up(patient.path, states[0], model_settings=model_settings,
             problem_options={"field_of_view": field_of_view, "violation_penalty": violation_penalty},

@@ -19,8 +19,8 @@ respiration model (:class:`respfit.model.RespirationModel`) and, per organ, the
 metric of the simulated surface against the target surface
 (:class:`respfit.metrics.SurfaceMetric`). How a batch is spread over processes is
 not the problem's business: ``evaluate`` hands it to the ``evaluator`` it was given
-(:mod:`respfit.parallel`: in this process by default, or a process pool, or any
-executor); every candidate is computed independently, so the result is
+(:mod:`respfit.parallel`: a process pool or any executor; without one, in this
+process); every candidate is computed independently, so the result is
 bit-identical whichever evaluator runs it.
 """
 
@@ -223,7 +223,6 @@ class RespirationProblem:
                  field_of_view: bool = True, violation_penalty: float = 0.0):
         from .model.parameters import DEFAULT_SPACE, ParameterSpace
         from .model.respiration import ModelSettings, RespirationModel
-        from .parallel import SerialEvaluator
 
         if not isinstance(patient, Patient):
             raise InputError(f"patient: expected a loaded bundle (respfit.load_patient(path)), got {type(patient).__name__}")
@@ -263,7 +262,8 @@ class RespirationProblem:
                         for o in self.objective_names}
         self.bounds = np.asarray(self.space.bounds, dtype=np.float64)
         self.name = f"{patient.path.name}/{state}"
-        self.evaluator = evaluator if evaluator is not None else SerialEvaluator()
+        #: how :meth:`evaluate` runs a batch: None, this process (:meth:`errors_of_rows`)
+        self.evaluator = evaluator
         self.evaluations = 0
 
     # -- one candidate -------------------------------------------------------------
@@ -339,13 +339,14 @@ class RespirationProblem:
 
         Every row must be finite and physically valid (an error names the row); values
         outside the search ranges are accepted (the optimisers keep to them). The
-        batch is run by :attr:`evaluator`. Counts evaluations in :attr:`evaluations`.
+        batch is run by :attr:`evaluator` (None: in this process). Counts evaluations
+        in :attr:`evaluations`.
         """
         if np.ndim(X) != 2 or np.shape(X)[1] != len(self.bounds):
             raise InputError(f"evaluate: expected an (n, {len(self.bounds)}) array of parameter vectors, "
                              f"got shape {np.shape(X)}")
         X = self.space.validate(X, within_ranges=False)  # every row, before any work
-        F = self.evaluator(self, X)
+        F = self.errors_of_rows(X) if self.evaluator is None else self.evaluator(self, X)
         self.evaluations += len(X)
         return F
 

@@ -109,7 +109,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._numba import kernel
+from .._jit import kernel
 from ..errors import InputError, SettingsError
 
 #: The fixed number of relaxation sweeps (part of the model's definition). With the

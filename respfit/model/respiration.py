@@ -58,7 +58,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .._numba import kernel
+from .._jit import kernel
 from ..errors import BundleError, InputError, SettingsError
 from ..geometry import Embedding, Surface, TetMesh
 from . import chainmail as cm
