@@ -12,7 +12,7 @@ diaphragm, ribs) with ``respfit phantom``, then prints:
 2. fTetWild per organ (one run: it dominates, and varies run to run);
 3. the whole ``prepare`` with the default worker count of a machine of ``--cores``
    cores (default: the cores this process may use; the count is capped by a memory
-   estimate per job, :func:`respfit.prepare.default_workers`): wall time and the peak
+   estimate per job, :func:`respfit.prepare.prepare_workers`): wall time and the peak
    resident memory of the process tree, against the estimate.
 
 ``--case E`` runs step 3 on the largest source case (ten 512 x 512 x 287 phases),
@@ -44,8 +44,9 @@ from respfit.meshing import surface as surf  # noqa: E402
 from respfit.meshing import tetra  # noqa: E402
 from respfit.phantom import make_phantom  # noqa: E402
 from respfit._workers import usable_cores  # noqa: E402
-from respfit.prepare import (MEMORY_BUDGET_BYTES, WORKER_BASE_BYTES, PrepareSettings, _OrganMasks,  # noqa: E402
-                             default_workers, job_memory_bytes, prepare)
+from respfit.prepare import (MEMORY_BUDGET_BYTES, WORKER_BASE_BYTES, PrepareSettings,  # noqa: E402
+                             job_memory_bytes, prepare, prepare_workers)
+from respfit.prepare.jobs import OrganMasks  # noqa: E402
 
 
 def median_time(fn, repeats):
@@ -64,7 +65,7 @@ def stage_table(path: Path, repeats: int, settings: PrepareSettings):
     rows.append(("read labels (gzip NIfTI)", "all", t_read, None, ""))
     total = t_read
     surfaces = {}
-    t_index, masks = median_time(lambda: _OrganMasks(labels, PRESETS["respfit"]), repeats)
+    t_index, masks = median_time(lambda: OrganMasks(labels, PRESETS["respfit"]), repeats)
     rows.append(("organ index + boxes (one pass)", "all", t_index, None, ""))
     total += t_index
     for organ in ("liver", "diaphragm", "ribs"):
@@ -158,7 +159,7 @@ def main(argv=None):
                 print(f"  {organ:<10} gmsh is {times['fTetWild'] / times['gmsh']:.0f} x faster")
         if not args.skip_full:
             voxels = int(np.prod(scan_inputs([reference])[0].geometry.size))
-            workers = default_workers(voxels, len(inputs), cores=args.cores)
+            workers = prepare_workers(voxels, len(inputs), cores=args.cores)
             estimate = (WORKER_BASE_BYTES + workers * job_memory_bytes(voxels)) / 2**30
             before = tree_rss_kib() / 2**20
             t = time.perf_counter()

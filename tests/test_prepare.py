@@ -725,15 +725,15 @@ def test_every_phantom_case_prepares_at_a_quarter_scale(case, tmp_path):
 
 
 def test_the_default_worker_count_is_capped_by_memory():
-    from respfit.prepare import MEMORY_BUDGET_BYTES, WORKER_BASE_BYTES, default_workers, job_memory_bytes
+    from respfit.prepare import MEMORY_BUDGET_BYTES, WORKER_BASE_BYTES, prepare_workers, job_memory_bytes
 
     largest = 512 * 512 * 287  # phantom case E at full size
     for cores in (1, 2, 8, 32, 128):
-        n = default_workers(largest, 10, cores=cores)
+        n = prepare_workers(largest, 10, cores=cores)
         assert 1 <= n <= cores and WORKER_BASE_BYTES + n * job_memory_bytes(largest) <= MEMORY_BUDGET_BYTES
-    assert default_workers(largest, 10, cores=32) < 8
-    assert default_workers(96 * 80 * 48, 10, cores=32) == 10  # small volumes: one worker per job
-    assert default_workers(96 * 80 * 48, 2, cores=1) == 1
+    assert prepare_workers(largest, 10, cores=32) < 8
+    assert prepare_workers(96 * 80 * 48, 10, cores=32) == 10  # small volumes: one worker per job
+    assert prepare_workers(96 * 80 * 48, 2, cores=1) == 1
 
 
 def test_a_later_prepare_removes_what_a_killed_prepare_left(tmp_path):
@@ -775,14 +775,14 @@ def test_a_later_prepare_removes_what_a_killed_prepare_left(tmp_path):
 
 
 def test_a_staging_folder_whose_owner_runs_is_left_alone(tmp_path):
-    from respfit.prepare import OWNER_FILE, _owner_record, remove_stale_staging
+    from respfit.prepare.staging import OWNER_FILE, owner_record, remove_stale_staging
 
     output = tmp_path / "b"
 
     def staging(name, **change):
         folder = tmp_path / f".b.{name}.partial"
         folder.mkdir()
-        (folder / OWNER_FILE).write_text(json.dumps({**_owner_record(output), **change}))
+        (folder / OWNER_FILE).write_text(json.dumps({**owner_record(output), **change}))
         return folder
 
     live = staging("live")  # this very process

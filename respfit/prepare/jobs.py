@@ -1,0 +1,314 @@
+"""The jobs of ``prepare`` and the workers that run them.
+
+One job per state (:func:`state_surfaces`: every organ's surface of that state) and
+one per tetrahedral organ of the reference state (:func:`organ_tetrahedra`), started
+as soon as the reference surfaces exist (:func:`run_jobs`). The worker count is capped
+by a memory estimate per job (:func:`prepare_workers`).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import patient as bundle
+from .._workers import submit_quietly, usable_cores
+from ..errors import InputError
+from ..imaging import StateSource, labels_present, read_labels
+from ..labelmaps import LabelMap, check_fits
+from .settings import REFERENCE_ONLY_ORGANS, TETRAHEDRAL_ORGANS, PrepareSettings
+
+log = logging.getLogger("respfit.prepare")
+
+#: Memory budget of a whole prepare (the parent and its workers), bytes: the default
+#: worker count is capped so that the jobs running at once fit in it.
+MEMORY_BUDGET_BYTES = 4 * 2**30
+#: Resident memory of a worker before its job (Python, numpy, SimpleITK, pymeshlab,
+#: gmsh loaded), and of the parent, bytes; measured about 0.25 GiB each.
+WORKER_BASE_BYTES = 300 * 2**20
+#: Peak bytes of one state's job per voxel of its grid, beyond the base (the labels,
+#: the organ index, masks, connected-component labels and the anti-aliased field of
+#: an organ's box). Measured on phantom case E at full size (ten 512 x 512 x 287
+#: states): 0.91 GB for one state in one process; the whole prepare with 3 workers
+#: peaks at 3.44 GiB (benchmarks/prepare.py), which 11 bytes per voxel estimates.
+JOB_BYTES_PER_VOXEL = 11
+
+
+def job_memory_bytes(voxels: int) -> int:
+    """Estimated peak resident memory (bytes) of one worker meshing a state of ``voxels``."""
+    return WORKER_BASE_BYTES + JOB_BYTES_PER_VOXEL * int(voxels)
+
+
+def prepare_workers(voxels: int, jobs: int, *, cores: int | None = None,
+                    budget_bytes: int = MEMORY_BUDGET_BYTES) -> int:
+    """The worker count ``prepare`` uses when none is given: the usable cores, no more
+    than there are jobs, and no more than fit in ``budget_bytes`` at
+    :func:`job_memory_bytes` each (after the parent's own base), at least 1."""
+    cores = usable_cores() if cores is None else cores
+    fit = (budget_bytes - WORKER_BASE_BYTES) // job_memory_bytes(voxels)
+    return max(1, min(cores, jobs, int(fit)))
+
+
+class OrganMasks:
+    """Masks of the label map's organs in one state, from one pass over the voxels.
+
+    Every organ's labels are mapped to a small organ index (one table lookup per
+    voxel), whose bounding boxes ``scipy.ndimage.find_objects`` finds in one more
+    pass; each mask is then built inside its organ's box only.
+    """
+
+    def __init__(self, labels: np.ndarray, label_map: LabelMap):
+        import scipy.ndimage as ndi
+
+        self.names = [o for o in label_map.organs if label_map.values(o)]
+        self.shape = labels.shape
+        top = int(labels.max(initial=0))
+        lut = np.zeros(max(top, max((v for o in self.names for v in label_map.values(o)), default=0)) + 1,
+                       dtype=np.uint8)
+        for k, organ in enumerate(self.names, start=1):
+            lut[list(label_map.values(organ))] = k
+        self.index = lut[labels]
+        self.boxes = ndi.find_objects(self.index, max_label=len(self.names))
+
+    def mask(self, *organs: str) -> np.ndarray:
+        """(z, y, x) bool mask of the union of ``organs`` (all False if none is present)."""
+        out = np.zeros(self.shape, dtype=bool)
+        for organ in organs:
+            if organ not in self.names:
+                continue
+            k = self.names.index(organ) + 1
+            box = self.boxes[k - 1]
+            if box is not None:
+                out[box] |= self.index[box] == k
+        return out
+
+
+def _who(source: StateSource) -> str:
+    """The user's file (and phase) in messages: ``ct4d.nii.gz phase 3``, or
+    ``inhale.nii.gz (state 'inhale')``; never a staging path."""
+    return source.where if source.phase is not None else f"{source.path} (state {source.name!r})"
+
+
+def _absent(source: StateSource, organ: str, values, present: list[int], label_map: LabelMap) -> InputError:
+    shown = ", ".join(map(str, present[:40])) + (" ..." if len(present) > 40 else "")
+    return InputError(
+        f"{_who(source)}: no voxel carries the {organ} labels {list(values)} of label map "
+        f"{label_map.name!r}; labels present: {shown or 'none'}; choose the right map with --labels"
+    )
+
+
+def _organ_mask(organ, source, masks, present, label_map, settings, spacing_zyx):
+    """(mask, derived): the organ's (z, y, x) mask in one state, and how a derived
+    diaphragm was made (None when labelled). InputError when the organ is absent."""
+    from ..meshing.diaphragm import derive_diaphragm
+
+    values = label_map.values(organ)
+    mask = masks.mask(organ) if values else None
+    if organ == "diaphragm" and (mask is None or not mask.any()):
+        # Not labelled: derive it from the lung bases and the organs under them.
+        lung = masks.mask("lung_bases")
+        if not lung.any():
+            shown = ", ".join(map(str, present[:40])) or "none"
+            raise InputError(
+                f"{_who(source)}: no diaphragm (labels {list(values)}) and no lung bases "
+                f"(labels {list(label_map.values('lung_bases'))}) to derive one from, in label map "
+                f"{label_map.name!r}; labels present: {shown}; choose the right map with --labels, "
+                "or leave the diaphragm out with --organs liver,ribs"
+            )
+        abdomen = masks.mask("liver", "abdomen")
+        try:
+            mask = derive_diaphragm(lung, abdomen, spacing_zyx, thickness_mm=settings.diaphragm_thickness_mm,
+                                    max_gap_mm=settings.diaphragm_max_gap_mm)
+        except InputError as exc:
+            raise InputError(f"{_who(source)}: {exc}") from None
+        return mask, {"method": "sheet between lung_bases and liver/abdomen (respfit.meshing.diaphragm)",
+                      "thickness_mm": settings.diaphragm_thickness_mm, "max_gap_mm": settings.diaphragm_max_gap_mm}
+    if mask is None or not mask.any():
+        raise _absent(source, organ, values, present, label_map)
+    return mask, None
+
+
+def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived) -> dict:
+    """Mesh one organ's mask into ``out_dir``; return its manifest record. Rib pieces
+    under ``min_rib_volume_mm3`` or too thin to contour are dropped and recorded;
+    InputError when nothing usable is left or the surface cannot be made closed."""
+    from ..meshing import surface as surf
+
+    t0 = time.perf_counter()
+    keep = "all" if organ == "ribs" else "largest"
+    mask, components = surf.select_components(mask, geometry.voxel_volume, keep=keep,
+                                              min_volume_mm3=settings.min_rib_volume_mm3)
+    if organ != "ribs" and components.kept_volume_mm3 < settings.min_organ_volume_mm3:
+        raise InputError(
+            f"{_who(source)}: the {organ} mask is tiny "
+            f"({components.kept_volume_mm3:.0f} mm^3 in its largest piece, under {settings.min_organ_volume_mm3:.0f}); "
+            "check the label values (--labels) or the segmentation"
+        )
+    if components.kept == 0:
+        raise InputError(f"{_who(source)}: every {organ} piece is under "
+                         f"{settings.min_rib_volume_mm3} mm^3; check the segmentation")
+    faces = surf.border_faces(mask)
+    sigmas_used = None
+    try:
+        if organ == "ribs":
+            raw, components.thin, sigmas_used = surf.marching_cubes_pieces(mask, geometry,
+                                                                           sigma_voxels=settings.sigma_voxels)
+            components.kept -= len(components.thin)
+            components.kept_volume_mm3 -= float(sum(components.thin))
+        else:
+            raw, _ = surf.marching_cubes_world(mask, geometry, sigma_voxels=settings.sigma_voxels)
+        del mask
+        target = settings.rib_target_vertices if organ == "ribs" else settings.target_vertices
+        final = surf.repair(surf.taubin_smooth(surf.decimate(raw, target), steps=settings.taubin_steps))
+        quality = surf.mesh_quality(final)
+        if not (quality["closed"] and quality["manifold"]):
+            raise surf.MeshingError("the surface is not closed and manifold after repair; try another "
+                                    "--target-vertices, or check the mask")
+    except surf.MeshingError as exc:
+        advice = ("; check the segmentation and its label values (--labels)" if "thin" in str(exc) else "")
+        raise InputError(f"{_who(source)}, {organ}: {exc}{advice}") from None
+    distance = surf.distance_to_raw(final, raw)
+    rel = bundle.surface_path(source.name, organ)
+    bundle.write_surface(Path(out_dir) / rel, final)
+    warnings = []
+    if faces:
+        warnings.append(f"{organ} touches the border of the image in state {source.name!r} "
+                        f"({', '.join(faces)}): its surface is closed along the border, the organ may be cut off")
+    if components.thin:
+        warnings.append(f"{organ} in state {source.name!r}: {len(components.thin)} piece(s) too thin to contour "
+                        f"were left out ({sum(components.thin):.0f} mm^3 in all)")
+    return {
+        "file": rel, **quality, "raw_vertices": int(len(raw.vertices)), "raw_faces": int(len(raw.faces)),
+        "components": components.to_json(), "raw_distance": distance, "touches_border": bool(faces),
+        "border_faces": faces, "derived": derived, "warnings": warnings,
+        **({"pieces_by_sigma_voxels": sigmas_used} if sigmas_used is not None else {}),
+        "time_s": round(time.perf_counter() - t0, 3),
+    }
+
+
+def state_surfaces(source: StateSource, label_map: LabelMap, organs: tuple[str, ...],
+                    settings: PrepareSettings, out_dir: str, reference: bool = True) -> dict:
+    """Worker: all surfaces of one state, written into ``out_dir``; returns the reports.
+
+    The label values present are checked against ``label_map`` first
+    (:func:`respfit.labelmaps.check_fits`). Only the reference state's ribs are used
+    (the fixed boundary of the model), so in other states (``reference`` false) the
+    ribs are meshed when they can be, and otherwise recorded as absent with a warning
+    (``file`` None), never an error."""
+    start = time.perf_counter()
+    labels = read_labels(source)
+    masks = OrganMasks(labels, label_map)
+    present = labels_present(labels)
+    del labels
+    check_fits(label_map, present, source.where)
+    geometry = source.geometry
+    spacing_zyx = tuple(reversed(geometry.spacing))
+    reports: dict = {}
+    for organ in organs:
+        t0 = time.perf_counter()
+        try:
+            mask, derived = _organ_mask(organ, source, masks, present, label_map, settings, spacing_zyx)
+            reports[organ] = _organ_surface(organ, source, mask, geometry, settings, out_dir, derived)
+        except InputError as exc:
+            if reference or organ not in REFERENCE_ONLY_ORGANS:
+                raise
+            reports[organ] = {
+                "file": None, "vertices": 0, "absent": str(exc), "border_faces": [], "touches_border": False,
+                "warnings": [f"{organ} in state {source.name!r} left out (only the reference state's {organ} are "
+                             f"used): {exc}"],
+                "time_s": round(time.perf_counter() - t0, 3),
+            }
+    return {"state": source.name, "organs": reports, "present_labels": present,
+            "time_s": round(time.perf_counter() - start, 3)}
+
+
+def organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, settings: PrepareSettings) -> dict:
+    """Worker: tetrahedra of one reference organ and the surface's embedding. With the
+    gmsh mesher, fTetWild is the fallback when gmsh cannot mesh the decimated surface;
+    the report says which ran."""
+    from ..meshing import tetra
+    from ..meshing.surface import MeshingError
+
+    t0 = time.perf_counter()
+    surface = bundle.read_surface(Path(out_dir) / surface_rel)
+    edge_mm = float(settings.tet_edge_mm[organ])
+    used, note = settings.tet_mesher, None
+    mesh = None
+    if used == "gmsh":
+        boundary_vertices = int(settings.tet_boundary_vertices[organ])
+        try:
+            mesh = tetra.tetrahedralize_coarse(surface, edge_length_mm=edge_mm, boundary_vertices=boundary_vertices)
+        except MeshingError as exc:
+            used, note = "ftetwild", f"gmsh failed ({exc}); fTetWild used instead, which is not deterministic"
+            log.warning("%s: %s", organ, note)
+    if mesh is None:
+        epsilon, coarsen = settings.epsilon_for(organ), bool(settings.tet_coarsen.get(organ, False))
+        mesh = tetra.tetrahedralize(surface, edge_length_mm=edge_mm, epsilon=epsilon,
+                                    stop_energy=settings.tet_stop_energy, coarsen=coarsen)
+    t_tet = time.perf_counter() - t0
+    embedding, outside = tetra.embed(surface.vertices, mesh)
+    bundle.write_tetmesh(Path(out_dir) / bundle.tetmesh_path(organ), mesh)
+    bundle.write_embedding(Path(out_dir) / bundle.embedding_path(organ), embedding)
+    dihedral = tetra.min_dihedral_angles(mesh)
+    return {
+        "file": bundle.tetmesh_path(organ), "embedding": bundle.embedding_path(organ),
+        "nodes": int(len(mesh.nodes)), "tets": int(len(mesh.tets)), "links": int(len(mesh.edges)),
+        "volume_mm3": float(mesh.signed_volumes.sum()), "surface_volume_mm3": surface.volume,
+        "min_dihedral_deg": float(dihedral.min()), "p1_dihedral_deg": float(np.percentile(dihedral, 1)),
+        "mesher": used, "mesher_note": note, "edge_length_mm": edge_mm,
+        **({"boundary_vertices": boundary_vertices} if used == "gmsh" else {"epsilon": epsilon, "coarsen": coarsen}),
+        "surface_vertices_outside": int((outside > 0).sum()),
+        "surface_max_outside_mm": float(outside.max(initial=0.0)),
+        "surface_p99_outside_mm": float(np.percentile(outside, 99)) if len(outside) else 0.0,
+        "time_s": round(time.perf_counter() - t0, 3), "mesher_time_s": round(t_tet, 3),
+    }
+
+
+class InlineExecutor:
+    """An executor that runs each job at once in this process (``workers=1``)."""
+
+    def submit(self, fn, *args):
+        future: cf.Future = cf.Future()
+        try:
+            future.set_result(fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller via the future
+            future.set_exception(exc)
+        return future
+
+    def shutdown(self, **_):
+        pass
+
+
+def run_jobs(pool, sources, label_map, organs, settings, staging, reference):
+    tet_organs = [o for o in organs if o in TETRAHEDRAL_ORGANS]
+    state_futures = {submit_quietly(pool, state_surfaces, s, label_map, organs, settings, str(staging),
+                                    s.name == reference): s for s in sources}
+    state_reports: dict = {}
+    tet_futures: dict = {}
+    pending = set(state_futures)
+    while pending:
+        done, pending = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+        for future in done:
+            result = future.result()
+            state_reports[result["state"]] = result
+            summary = ", ".join(f"{o} {r['vertices']} vertices" if r["file"] else f"{o} left out"
+                                for o, r in result["organs"].items())
+            log.info("[%d/%d] %s: %s (%.1f s)", len(state_reports), len(sources), result["state"], summary, result["time_s"])
+            if result["state"] == reference:
+                for organ in tet_organs:
+                    rel = result["organs"][organ]["file"]
+                    log.info("tetrahedralising %s (%s, edge %.1f mm)...", organ, settings.tet_mesher,
+                             settings.tet_edge_mm[organ])
+                    tet_futures[submit_quietly(pool, organ_tetrahedra, organ, str(staging), rel, settings)] = organ
+    tet_reports: dict = {}
+    for future in cf.as_completed(tet_futures):
+        organ = tet_futures[future]
+        report = future.result()
+        tet_reports[organ] = report
+        log.info("tetrahedra %s: %d nodes, %d tetrahedra, min dihedral %.1f deg (%.1f s)", organ,
+                 report["nodes"], report["tets"], report["min_dihedral_deg"], report["time_s"])
+    return state_reports, {o: tet_reports[o] for o in tet_organs}

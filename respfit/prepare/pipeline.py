@@ -1,0 +1,136 @@
+"""``prepare``: label volumes -> a patient bundle (the steps of :mod:`respfit.prepare`)."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import multiprocessing
+import os
+import time
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .. import patient as bundle
+from .._checks import whole_number
+from .._io import atomic_directory, atomic_write_json, check_new_output
+from .._workers import init_worker, stop_workers, worker_died
+from ..errors import InputError
+from ..imaging import labels_present, read_labels, scan_inputs
+from ..labelmaps import AUTO, MESHED_ORGANS, LabelMap, check_fits, choose_label_map, load_label_map
+from .jobs import InlineExecutor, prepare_workers, run_jobs
+from .manifest import build_manifest
+from .settings import TETRAHEDRAL_ORGANS, PrepareSettings
+from .staging import OWNER_FILE, owner_record, remove_stale_staging, split_4d
+
+log = logging.getLogger("respfit.prepare")
+
+def _resolve_organs(organs: Sequence[str], label_map: LabelMap) -> tuple[str, ...]:
+    organs = tuple(dict.fromkeys(o.strip() for o in organs if o.strip()))
+    unknown = [o for o in organs if o not in MESHED_ORGANS]
+    if unknown:
+        raise InputError(f"--organs: unknown organ {unknown[0]!r}; choose from {', '.join(MESHED_ORGANS)}")
+    if not organs:
+        raise InputError(f"--organs: no organ given; choose from {', '.join(MESHED_ORGANS)}")
+    for organ in organs:
+        if organ == "diaphragm" and not label_map.values("diaphragm"):
+            if not label_map.values("lung_bases") or not (label_map.values("liver") or label_map.values("abdomen")):
+                raise InputError(
+                    f"label map {label_map.name!r} has no diaphragm, and no lung bases and abdominal organs to "
+                    "derive one from; give a label map with 'diaphragm', or with 'lung_bases' and 'liver'/'abdomen'"
+                )
+        elif organ != "diaphragm" and not label_map.values(organ):
+            raise InputError(f"label map {label_map.name!r} has no label values for {organ!r}; add them to the map (--labels)")
+    return organs
+
+
+def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | None = None, *,
+            labels: str | os.PathLike | None = None, organs: Sequence[str] = MESHED_ORGANS,
+            reference: str | None = None, force: bool = False, workers: int | None = None,
+            settings: PrepareSettings | None = None) -> "bundle.Patient":
+    """Prepare a patient bundle from label volumes; return it loaded.
+
+    inputs : one label volume per breathing state (or one 4D file); the first state is
+      the reference unless ``reference`` names another.
+    output : the bundle folder (default ``./respfit-bundle``); an existing one is an
+      error unless ``force``.
+    labels : ``"auto"`` (the default, also for None: the preset the reference state's
+      label values fit, :func:`respfit.labelmaps.choose_label_map`), a preset name, or
+      a JSON/TOML label-map file. A preset the values do not fit is an InputError.
+    workers : processes (default :func:`respfit.prepare.jobs.prepare_workers`: the usable cores, capped by a
+      memory estimate per job); 1 runs inline.
+    """
+    if isinstance(inputs, (str, os.PathLike)):
+        inputs = [inputs]  # one file (a single state, or a 4D series)
+    if isinstance(organs, str):
+        organs = [o.strip() for o in organs.split(",")]
+    if workers is not None:
+        whole_number("--workers", workers)
+    if settings is not None and not isinstance(settings, PrepareSettings):
+        raise InputError(f"settings: expected a PrepareSettings, got {type(settings).__name__}")
+    settings = (settings or PrepareSettings()).validate()
+    output = Path(output) if output is not None else Path(bundle.DEFAULT_BUNDLE)
+    auto = labels is None or str(labels) == AUTO
+    protect = list(inputs) + ([labels] if not auto and Path(labels).exists() else [])
+    check_new_output(output, force=force, protect=protect, what="-o")  # before any reading
+    label_map = None if auto else load_label_map(labels)
+    if label_map is not None:
+        organs = _resolve_organs(organs, label_map)
+    sources = scan_inputs(inputs)
+    names = [s.name for s in sources]
+    if reference is None:
+        reference = names[0]
+    elif reference not in names:
+        raise InputError(f"--reference {reference!r} is not a state of the inputs; the states are {', '.join(names)}")
+    sources.sort(key=lambda s: s.name != reference)  # reference first, the rest in input order
+    remove_stale_staging(output)
+    t_start = time.perf_counter()
+    with atomic_directory(output, force=force, protect=protect) as staging:
+        atomic_write_json(staging / OWNER_FILE, owner_record(output))
+        readable = split_4d(sources, staging)
+        present = labels_present(read_labels(readable[0]))
+        if label_map is None:
+            label_map, why = choose_label_map(present, readable[0].where)
+            organs = _resolve_organs(organs, label_map)
+            choice = {"requested": AUTO, "chosen": label_map.name, "reason": why}
+        else:
+            check_fits(label_map, present, readable[0].where)
+            choice = {"requested": str(labels), "chosen": label_map.name, "reason": "named with --labels"}
+        settings.check_tetrahedral_organs(o for o in organs if o in TETRAHEDRAL_ORGANS)
+        tet_jobs = sum(o in TETRAHEDRAL_ORGANS for o in organs)
+        workers = workers or prepare_workers(int(np.prod(sources[0].geometry.size)), max(len(sources), tet_jobs))
+        log.info("preparing %d state(s) (%s; reference %s), organs %s, label map %s (%s), %d worker(s)",
+                 len(sources), ", ".join(names), reference, ", ".join(organs), label_map.name,
+                 "chosen by --labels auto: " + choice["reason"] if auto else "named with --labels", workers)
+        pool = (cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=init_worker)
+                if workers > 1 else InlineExecutor())
+        try:
+            state_reports, tet_reports = run_jobs(pool, readable, label_map, organs, settings, staging, reference)
+        except BaseException as exc:
+            # the jobs still running write into the staging folder, which is removed on the
+            # way out: wait for them (not waiting left it behind, half-written), or end them
+            # at once after an interruption
+            if isinstance(exc, KeyboardInterrupt):
+                stop_workers(pool)
+            else:
+                pool.shutdown(wait=True, cancel_futures=True)
+            if isinstance(exc, BrokenProcessPool):
+                raise worker_died("prepare") from None
+            raise
+        pool.shutdown(wait=True)
+        scratch = staging / ".scratch"
+        if scratch.exists():
+            for f in scratch.iterdir():
+                f.unlink()
+            scratch.rmdir()
+        manifest = build_manifest(sources, label_map, choice, organs, reference, settings, state_reports,
+                             tet_reports, staging, time.perf_counter() - t_start)
+        atomic_write_json(staging / bundle.MANIFEST, manifest)
+        (staging / OWNER_FILE).unlink()
+    for warning in manifest["warnings"]:
+        log.warning("warning: %s", warning)
+    log.info("bundle written to %s (%.1f s)", output, time.perf_counter() - t_start)
+    return bundle.load_patient(output)
