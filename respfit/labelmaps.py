@@ -24,31 +24,35 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
+from . import organs
 from .errors import InputError
 
-#: Organs that become meshes in a bundle.
-MESHED_ORGANS = ("liver", "diaphragm", "ribs")
-#: Organs used only to derive the diaphragm.
-HELPER_ORGANS = ("lung_bases", "abdomen")
-KNOWN_ORGANS = MESHED_ORGANS + HELPER_ORGANS
+#: Organs that become meshes in a bundle (:mod:`respfit.organs`).
+MESHED_ORGANS = organs.MESHED
+#: Organs used only to derive an unlabelled one.
+HELPER_ORGANS = organs.HELPERS
+KNOWN_ORGANS = organs.NAMES
 
 #: The default respfit label values, as written by ``respfit phantom``.
-RESPFIT_LABELS: dict[str, tuple[int, ...]] = {
-    "liver": (1,),
-    "diaphragm": (2,),
-    "ribs": (3,),
-    "lung_bases": (4,),
-}
+RESPFIT_LABELS: dict[str, tuple[int, ...]] = {o.name: o.respfit_labels for o in organs.ORGANS if o.respfit_labels}
 
-#: TotalSegmentator v2 "total" classes: liver 5; ribs left 1-12 = 92-103, right
-#: 1-12 = 104-115, costal cartilages 117; lower lung lobes left 11, right 14;
-#: spleen 1, stomach 6. It has no diaphragm class.
-TOTALSEGMENTATOR_LABELS: dict[str, tuple[int, ...]] = {
-    "liver": (5,),
-    "ribs": tuple(range(92, 116)) + (117,),
-    "lung_bases": (11, 14),
-    "abdomen": (1, 6),
-}
+#: TotalSegmentator v2 "total" classes (:data:`respfit.organs.ORGANS`). It has no
+#: diaphragm class.
+TOTALSEGMENTATOR_LABELS: dict[str, tuple[int, ...]] = {o.name: o.totalsegmentator_labels for o in organs.ORGANS
+                                                       if o.totalsegmentator_labels}
+
+
+def describe_labels(table: Mapping[str, tuple[int, ...]]) -> str:
+    """``{"liver": (1,), ...}`` as text for messages: ``2 diaphragm, 1 liver, ...``."""
+    def values(v):
+        runs: list[list[int]] = []
+        for x in sorted(v):
+            if runs and x == runs[-1][-1] + 1:
+                runs[-1].append(x)
+            else:
+                runs.append([x])
+        return "/".join(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs)
+    return ", ".join(f"{values(v)} {o.replace('_', ' ')}" for o, v in table.items())
 
 
 @dataclass(frozen=True)
@@ -76,6 +80,8 @@ PRESETS: dict[str, LabelMap] = {
 }
 #: ``--labels auto``: choose a preset from the values present (:func:`choose_label_map`).
 AUTO = "auto"
+#: The respfit preset's labels as text for messages.
+RESPFIT_TEXT = describe_labels(RESPFIT_LABELS)
 #: The label values a respfit segmentation may hold (every value of the preset).
 RESPFIT_VALUES = frozenset(v for vs in RESPFIT_LABELS.values() for v in vs)
 #: The largest class value of TotalSegmentator v2's "total" task (costal_cartilages).
@@ -96,8 +102,8 @@ def _show(values, limit: int = 40) -> str:
 
 
 def looks_like_respfit(present) -> bool:
-    """Every value present is a respfit label (1 liver, 2 diaphragm, 3 ribs, 4 lung
-    bases), and there is at least one."""
+    """Every value present is a respfit label (:data:`RESPFIT_LABELS`), and there is at
+    least one."""
     present = set(int(v) for v in present) - {0}
     return bool(present) and present <= RESPFIT_VALUES
 
@@ -126,7 +132,7 @@ def choose_label_map(present, where: str) -> tuple[LabelMap, str]:
 
     ``present`` : the label values present in the reference state (0 ignored).
 
-    1. ``respfit`` when every value present is one of its four (1 liver, 2 diaphragm,
+    1. ``respfit`` when every value present is one of its labels (2 diaphragm, 1 liver,
        3 ribs, 4 lung bases);
     2. else ``totalsegmentator`` when every value lies in its class range 1..117, the
        liver (5) is present, and so is a rib class (92-115, 117) or at least ten
@@ -145,8 +151,8 @@ def choose_label_map(present, where: str) -> tuple[LabelMap, str]:
         return PRESETS["totalsegmentator"], (f"{len(present)} label values up to {present[-1]}, liver 5 and "
                                              f"{because} present: TotalSegmentator output")
     raise InputError(
-        f"{where}: the label values present ({_show(present)}) fit neither the respfit map (1 liver, 2 diaphragm, "
-        f"3 ribs, 4 lung bases) nor TotalSegmentator's (liver 5, ribs 92-115, values up to {TOTALSEGMENTATOR_MAX}); "
+        f"{where}: the label values present ({_show(present)}) fit neither the respfit map ({RESPFIT_TEXT}) "
+        f"nor TotalSegmentator's (liver 5, ribs 92-115, values up to {TOTALSEGMENTATOR_MAX}); "
         "name the map with --labels: a JSON or TOML file {organ: [values]}, e.g. {\"liver\": [6], \"ribs\": [7, 8]}"
     )
 
@@ -163,8 +169,7 @@ def check_fits(label_map: LabelMap, present, where: str) -> None:
     present = sorted(set(int(v) for v in present) - {0})
     if label_map.name == "respfit":
         bad = [v for v in present if v not in RESPFIT_VALUES]
-        problem = (f"{len(bad)} value(s) outside its labels 1 liver, 2 diaphragm, 3 ribs, 4 lung bases, "
-                   f"the largest {bad[-1]}") if bad else None
+        problem = f"{len(bad)} value(s) outside its labels {RESPFIT_TEXT}, the largest {bad[-1]}" if bad else None
     else:
         bad = [v for v in present if v > TOTALSEGMENTATOR_MAX]
         problem = f"{len(bad)} value(s) above its classes 1..117, the largest {bad[-1]}" if bad \

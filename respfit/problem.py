@@ -37,14 +37,13 @@ import numpy as np
 from .errors import BundleError, InputError, SettingsError
 from .field_of_view import FieldOfView
 from .metrics import SurfaceMetric
+from .organs import ALPHA_ORGAN
 from .model.violations import link_residuals, link_violations, rms_mm
 from .optimizers.fitness import DEFAULT_ALPHA, AdaptiveWeightedSum, WeightedSum
 from .patient import Patient
 
 SPEC_FORMAT = "respfit-problem/1"
 SCALARIZATION_KINDS = ("weighted-sum", "adaptive")
-#: The organ whose term alpha weighs in the source's fitness (docs/method.md section 5).
-ALPHA_ORGAN = "diaphragm"
 
 
 def alpha_weights(alpha: float, objective_names) -> dict[str, float]:

@@ -40,6 +40,7 @@ from typing import Callable
 import numpy as np
 
 from .errors import InputError, SettingsError
+from .organs import DEFORMED
 from .optimizers import (
     AdaptiveWeightedSum,
     FunctionObjective,
@@ -324,7 +325,7 @@ def check_rescore(spec: OptimizerSpec) -> None:
 def check_records(spec: OptimizerSpec) -> None:
     """Every generation record holds normalised ``info`` and each objective's best so far
     (``best_each``), and goes through respfit fit's record and progress code into JSON."""
-    names = ("diaphragm", "liver")
+    names = DEFORMED
     obj = _Recording(_two_errors, _BOUNDS4, k=2, scalarization=WeightedSum([0.33, 0.67]))
     res = run(spec.make(), obj, budget=600, seed=9)
     running = None

@@ -342,15 +342,15 @@ def test_a_third_objective_needs_no_change_above_the_model(toy_bundle, tmp_path,
 
         def __init__(self, **kw):
             super().__init__(**kw)
-            self.surfaces = {**self.surfaces, "ribs": self.ribs}
+            self.surfaces = {**self.surfaces, "ribs": self.anchor}
 
         def run(self, params):
             sim = super().run(params)
-            return respiration.Simulation(surfaces={**sim.surfaces, "ribs": self.ribs.vertices}, nodes=sim.nodes,
+            return respiration.Simulation(surfaces={**sim.surfaces, "ribs": self.anchor.vertices}, nodes=sim.nodes,
                                           diagnostics={**sim.diagnostics, "ribs": {}})
 
         def simulate(self, params):
-            return {**super().simulate(params), "ribs": self.ribs.vertices}
+            return {**super().simulate(params), "ribs": self.anchor.vertices}
 
     monkeypatch.setattr(respiration, "RespirationModel", ThreeOrgans)
     result = fit(toy_bundle.path, optimizer="basic-ga", budget=40, seed=0, settings=SMALL, output=tmp_path / "3.json",

@@ -100,7 +100,7 @@ def test_oblique_direction_and_shifted_origin_give_the_world_shape(tmp_path):
 def test_toy_bundle_is_complete_and_valid(toy_bundle):
     p = respfit.load_patient(toy_bundle.path)
     assert p.states == ("inhale", "exhale") and p.reference == "inhale"
-    assert p.organs == ("liver", "diaphragm", "ribs") and p.tet_organs == ("liver", "diaphragm")
+    assert p.organs == ("diaphragm", "liver", "ribs") and p.tet_organs == ("diaphragm", "liver")
     for state in p.states:
         for organ in ("liver", "diaphragm"):
             info = p.mesh_info(state, organ)
@@ -720,7 +720,7 @@ def test_every_phantom_case_prepares_at_a_quarter_scale(case, tmp_path):
     res = make_phantom(tmp_path / "ph", case=case, scale=0.25)
     states = res.truth["states"]
     p = prepare([res.paths[s] for s in states], tmp_path / "b", workers=2)
-    assert p.states == tuple(states) and p.tet_organs == ("liver", "diaphragm")
+    assert p.states == tuple(states) and p.tet_organs == ("diaphragm", "liver")
     assert p.mesh_info(p.reference, "ribs")["closed"]
 
 

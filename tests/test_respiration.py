@@ -84,7 +84,7 @@ def test_tendon_moves_by_F_and_rib_fixed_nodes_stay(model, patient):
     X = patient.tetmesh("diaphragm").nodes
     n = np.array([0.0, 0.0, 1.0])
     tendon = (X - model.centroid) @ n + HAND["plane_d"] > 0
-    fixed = model.rib_distance < HAND["d_ribs"]
+    fixed = model.anchor_distance < HAND["d_ribs"]
     assert tendon.sum() > 10 and fixed.sum() > 10 and not (tendon & fixed).any()
     F = np.array([0.0, 2.0, -12.0])
     assert np.array_equal(sim.nodes["diaphragm"][tendon], X[tendon] + F)
@@ -100,7 +100,7 @@ def test_tendon_moves_by_F_and_rib_fixed_nodes_stay(model, patient):
 def test_fixed_wins_over_tendon(model, patient):
     sim = model.run(params(plane_d=500.0))  # every node on the tendon side
     X = patient.tetmesh("diaphragm").nodes
-    fixed = model.rib_distance < HAND["d_ribs"]
+    fixed = model.anchor_distance < HAND["d_ribs"]
     d = sim.diagnostics["diaphragm"]
     assert d["tendon_fixed_conflicts"] == fixed.sum() > 0
     assert d["tendon"] == len(X) - fixed.sum()
@@ -123,7 +123,7 @@ def test_attached_liver_nodes_follow_the_diaphragm_surface_at_their_nearest_poin
     sim = model.run(params())
     L = patient.tetmesh("liver").nodes
     dsurf = patient.surface("inhale", "diaphragm")
-    attached = model.diaphragm_distance < HAND["d_diaph"]
+    attached = model.attachment_distance < HAND["d_diaph"]
     assert sim.diagnostics["liver"]["attached"] == attached.sum() > 20
     disp = sim.surfaces["diaphragm"] - dsurf.vertices
     expect = np.einsum("nk,nkd->nd", model._att_bary, disp[model._att_vertices])
@@ -133,9 +133,9 @@ def test_attached_liver_nodes_follow_the_diaphragm_surface_at_their_nearest_poin
     tris = dsurf.vertices[dsurf.faces]
     for j in np.flatnonzero(attached)[:: max(1, attached.sum() // 12)]:
         dist, _ = _nearest_on_triangles(L[j], tris)
-        assert model.diaphragm_distance[j] <= dist + 1e-9 and dist - model.diaphragm_distance[j] < 0.05
+        assert model.attachment_distance[j] <= dist + 1e-9 and dist - model.attachment_distance[j] < 0.05
         q = np.einsum("k,kd->d", model._att_bary[j], dsurf.vertices[model._att_vertices[j]])
-        assert np.linalg.norm(q - L[j]) == pytest.approx(model.diaphragm_distance[j], abs=1e-9)
+        assert np.linalg.norm(q - L[j]) == pytest.approx(model.attachment_distance[j], abs=1e-9)
     # liver nodes away from the diaphragm moved too (pushed through ChainMail), and less
     free_moved = np.linalg.norm(got[~attached], axis=1)
     assert sim.diagnostics["liver"]["moved"] > 0 and free_moved.max() > 1.0

@@ -30,6 +30,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .. import organs
 from ..errors import InputError
 
 FRACTION = "fraction of rest length"
@@ -102,6 +103,18 @@ NAMES: tuple[str, ...] = tuple(p.name for p in PARAMETERS)
 N_PARAMETERS = len(PARAMETERS)
 INDEX = {name: i for i, name in enumerate(NAMES)}
 _BY_NAME = {p.name: p for p in PARAMETERS}
+#: The ChainMail limits of each deformed organ's links, parameters ``<organ>_<limit>``.
+LIMITS = ("compression", "stretch", "shear")
+
+
+def limit_names(organ: str) -> tuple[str, str, str]:
+    """The names of ``organ``'s compression, stretch and shear parameters."""
+    return tuple(f"{organ}_{limit}" for limit in LIMITS)
+
+
+_missing = [n for o in organs.DEFORMED for n in limit_names(o) if n not in INDEX]
+if _missing:
+    raise RuntimeError(f"respfit.organs: every deformed organ needs its ChainMail limits; no parameter {_missing}")
 
 
 def _unknown(names, what: str) -> InputError:
@@ -221,7 +234,7 @@ class ParameterSpace:
         """A (15,) vector as ``{name: value}`` (in the parameter order)."""
         p = _shape("parameter vector", p)
         if p.ndim != 1:
-            raise InputError(f"parameter vector: expected shape (15,), got {p.shape}")
+            raise InputError(f"parameter vector: expected shape ({N_PARAMETERS},), got {p.shape}")
         return {n: float(v) for n, v in zip(NAMES, p)}
 
     def from_dict(self, values: Mapping[str, float]) -> np.ndarray:
@@ -231,7 +244,7 @@ class ParameterSpace:
             raise _unknown(unknown, "parameter set")
         missing = [n for n in NAMES if n not in values]
         if missing:
-            raise InputError(f"parameter set: missing {', '.join(missing)} (all 15 are needed: {', '.join(NAMES)})")
+            raise InputError(f"parameter set: missing {', '.join(missing)} (all {N_PARAMETERS} are needed: {', '.join(NAMES)})")
         try:
             return np.array([float(values[n]) for n in NAMES], dtype=np.float64)
         except (TypeError, ValueError):
@@ -285,7 +298,7 @@ def _shape(what: str, p) -> np.ndarray:
     except (TypeError, ValueError):
         raise InputError(f"{what}: expected numbers, got {type(p).__name__}") from None
     if arr.shape[-1:] != (N_PARAMETERS,) or arr.ndim not in (1, 2):
-        raise InputError(f"{what}: expected shape (15,) or (n, 15), got {arr.shape}")
+        raise InputError(f"{what}: expected shape ({N_PARAMETERS},) or (n, {N_PARAMETERS}), got {arr.shape}")
     return arr
 
 
@@ -329,7 +342,7 @@ def load_params(path: str | os.PathLike, *, space: ParameterSpace | None = None,
         raise InputError(f"parameter file {str(path)!r}: not valid JSON ({exc})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("parameters"), dict):
         raise InputError(f"parameter file {str(path)!r}: expected a JSON object with a 'parameters' mapping "
-                         f"of the 15 names ({', '.join(NAMES)}) to values")
+                         f"of the {N_PARAMETERS} names ({', '.join(NAMES)}) to values")
     if doc.get("format", PARAMS_FORMAT) != PARAMS_FORMAT:
         raise InputError(f"parameter file {str(path)!r}: format {doc.get('format')!r}, expected {PARAMS_FORMAT!r}")
     values = {}
@@ -372,7 +385,7 @@ def near_bounds(x, space: ParameterSpace | None = None, *, tolerance: float = 0.
     else:
         p = _shape("parameter vector", x)
         if p.ndim != 1:
-            raise InputError(f"near_bounds: expected one (15,) vector, got shape {p.shape}")
+            raise InputError(f"near_bounds: expected one ({N_PARAMETERS},) vector, got shape {p.shape}")
     if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not 0.0 <= tolerance < 0.5:
         raise InputError(f"near_bounds: tolerance {tolerance!r} must be a number in [0, 0.5) "
                          "(a fraction of each range's width)")

@@ -58,15 +58,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import organs as organ_table
 from .._jit import kernel
 from ..errors import BundleError, InputError, SettingsError
 from ..geometry import Embedding, Surface, TetMesh
 from . import chainmail as cm
-from .parameters import DEFAULT_SPACE, INDEX, N_PARAMETERS, ParameterSpace
+from .parameters import DEFAULT_SPACE, INDEX, N_PARAMETERS, ParameterSpace, limit_names
 
 #: The organs the model deforms, in the one order every layer above uses (objective
-#: columns, records, CSV columns, weights, plots): the source fitness's term order.
-ORGANS = ("diaphragm", "liver")
+#: columns, records, CSV columns, weights, plots): :data:`respfit.organs.DEFORMED`.
+ORGANS = organ_table.DEFORMED
+#: The driven organ (tendon plane, rib attachment: the diaphragm), the boundary organ
+#: it is anchored to (the ribs), and the organ attached to it (the liver): the chain of
+#: docs/method.md section 3, read from :mod:`respfit.organs`.
+DRIVEN = organ_table.DRIVEN
+ANCHOR = organ_table.organ(DRIVEN).anchor
+FOLLOWERS = organ_table.followers(DRIVEN)
+if len(FOLLOWERS) != 1 or set(ORGANS) != {DRIVEN, *FOLLOWERS}:
+    raise RuntimeError("respfit.organs: the 15-parameter model deforms one driven organ and one organ attached "
+                      f"to it; the table gives driven {DRIVEN}, attached {FOLLOWERS}, deformed {ORGANS}")
+(FOLLOWER,) = FOLLOWERS
 MEMBERSHIPS = ("hard", "smooth")
 #: Default ramp width of the smooth-membership setting, mm.
 DEFAULT_RAMP_MM = 4.0
@@ -234,7 +245,7 @@ class RespirationModel:
 
     organs = ORGANS
 
-    def __init__(self, *, tetmeshes: dict, surfaces: dict, embeddings: dict, ribs: Surface,
+    def __init__(self, *, tetmeshes: dict, surfaces: dict, embeddings: dict, anchor: Surface,
                  settings: ModelSettings | None = None, space: ParameterSpace | None = None):
         t0 = time.perf_counter()
         self.settings = settings or ModelSettings()
@@ -247,25 +258,26 @@ class RespirationModel:
         self.tetmeshes = {o: tetmeshes[o] for o in ORGANS}
         self.surfaces = {o: surfaces[o] for o in ORGANS}
         self.embeddings = {o: embeddings[o] for o in ORGANS}
-        self.ribs = ribs
+        #: the anchor's surface (the ribs), world mm
+        self.anchor = anchor
         self.graphs = {o: cm.LinkGraph.from_tetmesh(self.tetmeshes[o]) for o in ORGANS}
         # embedding as (n, 4) node indices and weights, for one gather per simulation
         self._emb_nodes = {o: np.ascontiguousarray(self.tetmeshes[o].tets[self.embeddings[o].tet], dtype=np.int64)
                            for o in ORGANS}
         self._emb_bary = {o: np.ascontiguousarray(self.embeddings[o].bary, dtype=np.float64) for o in ORGANS}
-        self._dia_rest_surface = self._embed("diaphragm", self.tetmeshes["diaphragm"].nodes)
-        dia = self.tetmeshes["diaphragm"]
+        self._driven_rest_surface = self._embed(DRIVEN, self.tetmeshes[DRIVEN].nodes)
+        dia = self.tetmeshes[DRIVEN]
         vol = np.abs(dia.signed_volumes)
         centres = dia.nodes[dia.tets].mean(axis=1)
         #: Diaphragm centroid (3,), world mm: the origin of the plane offset d.
         self.centroid = (vol[:, None] * centres).sum(axis=0) / vol.sum()
         self._dia_rel = dia.nodes - self.centroid
-        #: (N_d,) distance of each diaphragm node to the rib surface, mm.
-        self.rib_distance, _, _ = _closest_on_surface(ribs, dia.nodes)
-        dsurf = self.surfaces["diaphragm"]
+        #: (N_d,) distance of each diaphragm node to the rib surface (the anchor), mm.
+        self.anchor_distance, _, _ = _closest_on_surface(anchor, dia.nodes)
+        dsurf = self.surfaces[DRIVEN]
         #: (N_l,) distance of each liver node to the reference diaphragm surface, mm,
         #: with the nearest triangle and the barycentric coordinates of the nearest point.
-        self.diaphragm_distance, tri, bary = _closest_on_surface(dsurf, self.tetmeshes["liver"].nodes)
+        self.attachment_distance, tri, bary = _closest_on_surface(dsurf, self.tetmeshes[FOLLOWER].nodes)
         self._att_vertices = np.ascontiguousarray(dsurf.faces[tri], dtype=np.int64)  # (N_l, 3) surface vertex ids
         self._att_bary = np.ascontiguousarray(bary, dtype=np.float64)  # (N_l, 3)
         self.build_seconds = time.perf_counter() - t0
@@ -273,32 +285,32 @@ class RespirationModel:
     # -- construction ----------------------------------------------------------
 
     @staticmethod
-    def check_patient(patient, *, ribs_organ: str = "ribs") -> None:
+    def check_patient(patient) -> None:
         """A BundleError unless the bundle has what the model needs: tetrahedra of
-        the liver and the diaphragm, and a rib surface (checked before any work)."""
-        if ribs_organ not in patient.organs:
-            raise BundleError(f"bundle {getattr(patient, 'path', '')}: no {ribs_organ!r} surface; the respiration "
-                              f"model fixes the diaphragm to the ribs (organs present: {', '.join(patient.organs)})")
+        the organs it deforms, and the anchor's (rib) surface (checked before any work)."""
+        if ANCHOR not in patient.organs:
+            raise BundleError(f"bundle {getattr(patient, 'path', '')}: no {ANCHOR!r} surface; the respiration "
+                              f"model fixes the {DRIVEN} to the {ANCHOR} (organs present: {', '.join(patient.organs)})")
         missing = [o for o in ORGANS if o not in patient.tet_organs]
         if missing:
             raise BundleError(f"bundle {getattr(patient, 'path', '')}: no tetrahedra for {', '.join(missing)}; the "
-                              f"respiration model deforms liver and diaphragm (it has {', '.join(patient.tet_organs) or 'none'})")
+                              f"respiration model deforms {' and '.join(ORGANS)} (it has "
+                              f"{', '.join(patient.tet_organs) or 'none'})")
 
     @classmethod
-    def from_patient(cls, patient, *, space: ParameterSpace | None = None, ribs_organ: str = "ribs",
-                     **settings) -> "RespirationModel":
+    def from_patient(cls, patient, *, space: ParameterSpace | None = None, **settings) -> "RespirationModel":
         """The model of a loaded bundle (:func:`respfit.patient.load_patient`): the
         reference state's liver and diaphragm (tetrahedra, surfaces, embeddings) and
         its rib surface. ``settings``: see :class:`ModelSettings` and
         :data:`SETTING_NAMES` (membership, ramp_mm, sweeps, spread_sweeps, ...)."""
         opts = ModelSettings.from_options(**settings)
         ref = patient.reference
-        cls.check_patient(patient, ribs_organ=ribs_organ)
+        cls.check_patient(patient)
         return cls(
             tetmeshes={o: patient.tetmesh(o) for o in ORGANS},
             surfaces={o: patient.surface(ref, o) for o in ORGANS},
             embeddings={o: patient.embedding(o) for o in ORGANS},
-            ribs=patient.surface(ref, ribs_organ),
+            anchor=patient.surface(ref, ANCHOR),
             settings=opts, space=space,
         )
 
@@ -311,18 +323,18 @@ class RespirationModel:
         force = p[[INDEX["force_x"], INDEX["force_y"], INDEX["force_z"]]]
         d_ribs, d_diaph, d = p[INDEX["d_ribs"]], p[INDEX["d_diaph"]], p[INDEX["plane_d"]]
         has_plane = norm >= MIN_NORMAL  # no plane: no tendon
-        nodes = self.tetmeshes["diaphragm"].nodes
+        nodes = self.tetmeshes[DRIVEN].nodes
         if self.settings.membership == "hard":
             weight, target, n_fixed, n_tendon, n_conflict, w_a = _hard_membership(
-                self._dia_rel, nodes, self.rib_distance, normal / norm if has_plane else normal, has_plane,
-                float(d), float(d_ribs), force, self.diaphragm_distance, float(d_diaph))
+                self._dia_rel, nodes, self.anchor_distance, normal / norm if has_plane else normal, has_plane,
+                float(d), float(d_ribs), force, self.attachment_distance, float(d_diaph))
             counts = {"fixed": n_fixed, "tendon": n_tendon, "tendon_fixed_conflicts": n_conflict}
             return weight, target, counts, w_a
         ramp = self.settings.ramp_mm
         nd = len(self._dia_rel)
         s = self._dia_rel @ (normal / norm) + d if has_plane else np.full(nd, -np.inf)
         w_t = np.clip(s / ramp, 0.0, 1.0)
-        w_f = np.clip((d_ribs - self.rib_distance) / ramp, 0.0, 1.0)
+        w_f = np.clip((d_ribs - self.anchor_distance) / ramp, 0.0, 1.0)
         weight = 1.0 - (1.0 - w_f) * (1.0 - w_t)
         scale = np.divide((1.0 - w_f) * w_t, weight, out=np.zeros(nd), where=weight > 0)
         fixed, tendon_raw = w_f >= 1.0, w_t > 0.0
@@ -331,7 +343,7 @@ class RespirationModel:
         counts = {"fixed": int(np.count_nonzero(fixed)), "tendon": int(np.count_nonzero(tendon)),
                   "tendon_fixed_conflicts": int(np.count_nonzero(tendon_raw & fixed)),
                   "soft": int(np.count_nonzero((weight > 0) & (weight < 1)))}
-        w_a = np.clip((d_diaph - self.diaphragm_distance) / ramp, 0.0, 1.0)
+        w_a = np.clip((d_diaph - self.attachment_distance) / ramp, 0.0, 1.0)
         return weight, target, counts, w_a
 
     def run(self, params) -> Simulation:
@@ -344,30 +356,28 @@ class RespirationModel:
         hard nodes), ``violated_links``, ``spread_sweeps``, ``sweeps``."""
         p = self.space.validate(params, within_ranges=False)
         if p.ndim != 1:
-            raise InputError(f"parameters: expected one (15,) vector, got shape {p.shape}; use simulate_batch")
+            raise InputError(f"parameters: expected one ({N_PARAMETERS},) vector, got shape {p.shape}; use simulate_batch")
         return self._run(p)
 
     def _limits(self, organ, p):
-        c = p[INDEX[f"{organ}_compression"]]
-        s = p[INDEX[f"{organ}_stretch"]]
-        h = p[INDEX[f"{organ}_shear"]]
+        c, s, h = (p[INDEX[name]] for name in limit_names(organ))
         L = self.graphs[organ].lengths
         return (1.0 - c) * L, (1.0 + s) * L, h * L
 
     def _run(self, p) -> Simulation:
         opts = self.settings.solver
         weight, target, dcounts, w_a = self._membership(p)
-        g = self.graphs["diaphragm"]
-        res_d = cm.solve_unchecked(g, weight, target, *self._limits("diaphragm", p), opts)
+        g = self.graphs[DRIVEN]
+        res_d = cm.solve_unchecked(g, weight, target, *self._limits(DRIVEN, p), opts)
         dia_nodes = res_d.positions
-        dia_surface = self._embed("diaphragm", dia_nodes)
+        dia_surface = self._embed(DRIVEN, dia_nodes)
         # liver attachment: displacement of the diaphragm surface at each nearest point
         # (relative to the embedded rest nodes, so that no motion gives exactly zero)
-        disp = dia_surface - self._dia_rest_surface
-        gl = self.graphs["liver"]
+        disp = dia_surface - self._driven_rest_surface
+        gl = self.graphs[FOLLOWER]
         ltarget = _attachment_target(gl.rest, w_a > 0, self._att_vertices, self._att_bary, disp)
-        res_l = cm.solve_unchecked(gl, np.ascontiguousarray(w_a), ltarget, *self._limits("liver", p), opts)
-        liver_surface = self._embed("liver", res_l.positions)
+        res_l = cm.solve_unchecked(gl, np.ascontiguousarray(w_a), ltarget, *self._limits(FOLLOWER, p), opts)
+        liver_surface = self._embed(FOLLOWER, res_l.positions)
         diag_d = dict(dcounts)
         diag_l = {"attached": int(np.count_nonzero(w_a >= 1.0))}
         if self.settings.membership == "smooth":
@@ -375,9 +385,9 @@ class RespirationModel:
         for diag, res in ((diag_d, res_d), (diag_l, res_l)):
             diag.update(moved=res.n_moved, residual_mm=res.residual, residual_hard_mm=res.residual_hard,
                         violated_links=res.n_violated, spread_sweeps=res.spread_sweeps, sweeps=res.sweeps)
-        return Simulation(surfaces={"liver": liver_surface, "diaphragm": dia_surface},
-                          nodes={"liver": res_l.positions, "diaphragm": dia_nodes},
-                          diagnostics={"liver": diag_l, "diaphragm": diag_d})
+        return Simulation(surfaces={DRIVEN: dia_surface, FOLLOWER: liver_surface},
+                          nodes={DRIVEN: dia_nodes, FOLLOWER: res_l.positions},
+                          diagnostics={DRIVEN: diag_d, FOLLOWER: diag_l})
 
     def _embed(self, organ, nodes):
         return _embed_numba(nodes, self._emb_nodes[organ], self._emb_bary[organ])
@@ -391,7 +401,7 @@ class RespirationModel:
         """(m, 15) parameter vectors -> organ -> (m, n, 3) float64 surface vertices."""
         p = self.space.validate(params, within_ranges=False)
         if p.ndim != 2:
-            raise InputError(f"parameters: expected an (m, 15) batch, got shape {p.shape}")
+            raise InputError(f"parameters: expected an (m, {N_PARAMETERS}) batch, got shape {p.shape}")
         out = {o: np.empty((len(p), len(self.surfaces[o].vertices), 3)) for o in ORGANS}
         for k in range(len(p)):
             sim = self._run(p[k])
@@ -408,4 +418,5 @@ class RespirationModel:
         return f"RespirationModel({sizes}, membership={self.settings.membership!r})"
 
 
-__all__ = ["RespirationModel", "ModelSettings", "Simulation", "ORGANS", "MEMBERSHIPS", "SETTING_NAMES", "N_PARAMETERS"]
+__all__ = ["RespirationModel", "ModelSettings", "Simulation", "ORGANS", "DRIVEN", "FOLLOWER", "ANCHOR", "MEMBERSHIPS",
+           "SETTING_NAMES", "N_PARAMETERS"]

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import chainmail as cm
-from .parameters import INDEX
+from .parameters import INDEX, N_PARAMETERS
 
 __all__ = ["DEFAULT_TOLERANCE_MM", "link_residuals", "link_violations", "rms_mm"]
 
@@ -36,7 +36,7 @@ def link_residuals(model, params, simulation=None) -> dict[str, np.ndarray]:
     """
     p = model.space.validate(params, within_ranges=False)
     if p.ndim != 1:
-        raise InputError(f"link_residuals: expected one (15,) parameter vector, got shape {p.shape}")
+        raise InputError(f"link_residuals: expected one ({N_PARAMETERS},) parameter vector, got shape {p.shape}")
     sim = model.run(p) if simulation is None else simulation
     out = {}
     for organ, graph in model.graphs.items():
@@ -57,7 +57,7 @@ def link_violations(model, params, simulation=None, *, tolerance_mm: float = DEF
     violated by more than ``tolerance_mm``), ``max_mm`` (largest violation) and
     ``rms_mm`` (RMS of the violations over all links, 0 for a feasible simulation).
 
-    Returns ``{"liver": {...}, "diaphragm": {...}, "all": {...}}`` of numbers.
+    Returns ``{organ: {...} for each deformed organ, "all": {...}}`` of numbers.
     """
     if isinstance(tolerance_mm, bool) or not isinstance(tolerance_mm, (int, float)) or not tolerance_mm >= 0:
         raise InputError(f"link_violations: tolerance_mm must be a number >= 0 (mm), got {tolerance_mm!r}")

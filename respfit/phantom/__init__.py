@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import organs
 from .._version import __version__
 from ..errors import InputError
 from ..labelmaps import RESPFIT_LABELS, TOTALSEGMENTATOR_LABELS
@@ -402,7 +403,7 @@ class Phantom:
             "profile": profile,
             "amplitudes": amplitudes,
             "reference_mesh": {o: {"vertices": int(len(m.model.surfaces[o].vertices)),
-                                   "nodes": int(m.model.graphs[o].n_nodes)} for o in ("liver", "diaphragm")},
+                                   "nodes": int(m.model.graphs[o].n_nodes)} for o in organs.DEFORMED},
             "analytic_motion_unused": {k: _r(v) if isinstance(v, float) else v for k, v in c.motion.to_json().items()},
         }
 

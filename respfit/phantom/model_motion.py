@@ -30,8 +30,16 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import organs
+
 from ..errors import InputError
 from .voxelise import Grid, _keep_largest
+
+#: The deformed organs in the order their simulated surfaces are painted into the
+#: labels: where the two overlap (a voxel centre inside both), the diaphragm wins.
+PAINT_ORDER = ("liver", "diaphragm")
+if set(PAINT_ORDER) != set(organs.DEFORMED):
+    raise RuntimeError(f"model-motion phantom: PAINT_ORDER {PAINT_ORDER} must hold the deformed organs {organs.DEFORMED}")
 
 #: The tendon displacement is taken from the case's analytic motion amplitudes
 #: (lr, ap, si); the other parameters are these (inside the default ranges, away from
@@ -186,13 +194,13 @@ class ModelMotion:
         if amplitude == 0.0:
             return out
         sim = self.simulation(amplitude)
-        for organ in ("liver", "diaphragm"):
+        for organ in PAINT_ORDER:
             out[out == codes[organ]] = 0
         protected = np.isin(out, rib_codes)
-        for organ in ("liver", "diaphragm"):
+        for organ in PAINT_ORDER:
             mask = surface_mask(sim.surfaces[organ], self.model.surfaces[organ].faces, self.grid)
             out[mask & ~protected] = codes[organ]
-        for organ in ("liver", "diaphragm"):
+        for organ in PAINT_ORDER:
             _keep_largest(out, codes[organ])
         return out
 

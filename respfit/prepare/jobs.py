@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import organs
 from .. import patient as bundle
 from .._workers import submit_quietly, usable_cores
 from ..errors import InputError
@@ -103,29 +104,32 @@ def _absent(source: StateSource, organ: str, values, present: list[int], label_m
 
 def _organ_mask(organ, source, masks, present, label_map, settings, spacing_zyx):
     """(mask, derived): the organ's (z, y, x) mask in one state, and how a derived
-    diaphragm was made (None when labelled). InputError when the organ is absent."""
+    organ (the diaphragm) was made (None when labelled). InputError when it is absent."""
     from ..meshing.diaphragm import derive_diaphragm
 
     values = label_map.values(organ)
     mask = masks.mask(organ) if values else None
-    if organ == "diaphragm" and (mask is None or not mask.any()):
-        # Not labelled: derive it from the lung bases and the organs under them.
-        lung = masks.mask("lung_bases")
-        if not lung.any():
+    between = organs.organ(organ).derived_between
+    if between is not None and (mask is None or not mask.any()):
+        # Not labelled: derive it as the sheet between the organs above and below it.
+        above, below = between
+        upper = masks.mask(*above)
+        if not upper.any():
             shown = ", ".join(map(str, present[:40])) or "none"
+            kept = ",".join(o for o in organs.MESHED if o != organ)
             raise InputError(
-                f"{_who(source)}: no diaphragm (labels {list(values)}) and no lung bases "
-                f"(labels {list(label_map.values('lung_bases'))}) to derive one from, in label map "
+                f"{_who(source)}: no {organ} (labels {list(values)}) and no {organs.in_words(above)} "
+                f"(labels {[v for o in above for v in label_map.values(o)]}) to derive one from, in label map "
                 f"{label_map.name!r}; labels present: {shown}; choose the right map with --labels, "
-                "or leave the diaphragm out with --organs liver,ribs"
+                f"or leave the {organ} out with --organs {kept}"
             )
-        abdomen = masks.mask("liver", "abdomen")
+        lower = masks.mask(*below)
         try:
-            mask = derive_diaphragm(lung, abdomen, spacing_zyx, thickness_mm=settings.diaphragm_thickness_mm,
+            mask = derive_diaphragm(upper, lower, spacing_zyx, thickness_mm=settings.diaphragm_thickness_mm,
                                     max_gap_mm=settings.diaphragm_max_gap_mm)
         except InputError as exc:
             raise InputError(f"{_who(source)}: {exc}") from None
-        return mask, {"method": "sheet between lung_bases and liver/abdomen (respfit.meshing.diaphragm)",
+        return mask, {"method": f"sheet between {organs.in_words(above)} and {organs.in_words(below)} (respfit.meshing.diaphragm)",
                       "thickness_mm": settings.diaphragm_thickness_mm, "max_gap_mm": settings.diaphragm_max_gap_mm}
     if mask is None or not mask.any():
         raise _absent(source, organ, values, present, label_map)
@@ -139,10 +143,10 @@ def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived) ->
     from ..meshing import surface as surf
 
     t0 = time.perf_counter()
-    keep = "all" if organ == "ribs" else "largest"
+    keep = organs.organ(organ).keep_pieces
     mask, components = surf.select_components(mask, geometry.voxel_volume, keep=keep,
                                               min_volume_mm3=settings.min_rib_volume_mm3)
-    if organ != "ribs" and components.kept_volume_mm3 < settings.min_organ_volume_mm3:
+    if keep == "largest" and components.kept_volume_mm3 < settings.min_organ_volume_mm3:
         raise InputError(
             f"{_who(source)}: the {organ} mask is tiny "
             f"({components.kept_volume_mm3:.0f} mm^3 in its largest piece, under {settings.min_organ_volume_mm3:.0f}); "
@@ -154,7 +158,7 @@ def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived) ->
     faces = surf.border_faces(mask)
     sigmas_used = None
     try:
-        if organ == "ribs":
+        if keep == "all":
             raw, components.thin, sigmas_used = surf.marching_cubes_pieces(mask, geometry,
                                                                            sigma_voxels=settings.sigma_voxels)
             components.kept -= len(components.thin)
@@ -162,7 +166,7 @@ def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived) ->
         else:
             raw, _ = surf.marching_cubes_world(mask, geometry, sigma_voxels=settings.sigma_voxels)
         del mask
-        target = settings.rib_target_vertices if organ == "ribs" else settings.target_vertices
+        target = settings.rib_target_vertices if keep == "all" else settings.target_vertices
         final = surf.repair(surf.taubin_smooth(surf.decimate(raw, target), steps=settings.taubin_steps))
         quality = surf.mesh_quality(final)
         if not (quality["closed"] and quality["manifold"]):

@@ -13,6 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .. import organs as organ_table
 from .. import patient as bundle
 from .._checks import whole_number
 from .._io import atomic_directory, atomic_write_json, check_new_output
@@ -35,15 +36,18 @@ def _resolve_organs(organs: Sequence[str], label_map: LabelMap) -> tuple[str, ..
     if not organs:
         raise InputError(f"--organs: no organ given; choose from {', '.join(MESHED_ORGANS)}")
     for organ in organs:
-        if organ == "diaphragm" and not label_map.values("diaphragm"):
-            if not label_map.values("lung_bases") or not (label_map.values("liver") or label_map.values("abdomen")):
+        between = organ_table.organ(organ).derived_between
+        if between is not None and not label_map.values(organ):
+            above, below = between
+            if not any(label_map.values(o) for o in above) or not any(label_map.values(o) for o in below):
                 raise InputError(
-                    f"label map {label_map.name!r} has no diaphragm, and no lung bases and abdominal organs to "
-                    "derive one from; give a label map with 'diaphragm', or with 'lung_bases' and 'liver'/'abdomen'"
+                    f"label map {label_map.name!r} has no {organ}, and no {organ_table.in_words(above)} and "
+                    f"{organ_table.in_words(below)} to derive one from; give a label map with '{organ}', or with "
+                    f"{' or '.join(repr(o) for o in above)} and {' or '.join(repr(o) for o in below)}"
                 )
-        elif organ != "diaphragm" and not label_map.values(organ):
+        elif between is None and not label_map.values(organ):
             raise InputError(f"label map {label_map.name!r} has no label values for {organ!r}; add them to the map (--labels)")
-    return organs
+    return tuple(o for o in MESHED_ORGANS if o in organs)  # the table's order, whatever order they were given in
 
 
 def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | None = None, *,

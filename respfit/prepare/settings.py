@@ -5,13 +5,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from .. import organs
 from ..errors import InputError
 
 #: Organs that get tetrahedra (ribs are only the fixed boundary: docs/method.md section 2).
-TETRAHEDRAL_ORGANS = ("liver", "diaphragm")
+TETRAHEDRAL_ORGANS = organs.TETRAHEDRAL
 #: Organs whose surface only the reference state needs: another state's ribs are
-#: meshed when they can be, never an error (:func:`_state_surfaces`).
-REFERENCE_ONLY_ORGANS = ("ribs",)
+#: meshed when they can be, never an error (:func:`respfit.prepare.jobs.state_surfaces`).
+REFERENCE_ONLY_ORGANS = organs.REFERENCE_ONLY
+
+
+def _each(value) -> dict:
+    """``{organ: value}`` for every tetrahedral organ."""
+    return {o: value for o in TETRAHEDRAL_ORGANS}
+
 
 #: Tetrahedra settings by name (``respfit prepare --tetrahedra NAME``).
 #:
@@ -20,16 +27,16 @@ REFERENCE_ONLY_ORGANS = ("ribs",)
 #:   1 ms per simulation). Deterministic. On the rough TotalSegmentator example (3 mm
 #:   voxels) 99% of the liver's surface vertices lie within 1.3 mm of its tetrahedra.
 #: - "fine": the same at 1,000 boundary vertices and 15 mm.
-#: - "ftetwild": fTetWild, 25 mm, the liver coarsened (about 480 + 740 nodes); not
+#: - "ftetwild": fTetWild, 25 mm, each organ's envelope and coarsening from
+#:   :data:`respfit.organs.ORGANS` (the liver coarsened: about 480 + 740 nodes); not
 #:   deterministic (wildmeshing/fTetWild#72), and on the same real example 99% within
 #:   3.4 mm only. Also the fallback when gmsh cannot mesh a decimated surface.
 TETRAHEDRA_PRESETS = {
-    "fast": {"tet_mesher": "gmsh", "tet_edge_mm": {"liver": 25.0, "diaphragm": 25.0},
-             "tet_boundary_vertices": {"liver": 500, "diaphragm": 500}},
-    "fine": {"tet_mesher": "gmsh", "tet_edge_mm": {"liver": 15.0, "diaphragm": 15.0},
-             "tet_boundary_vertices": {"liver": 1000, "diaphragm": 1000}},
-    "ftetwild": {"tet_mesher": "ftetwild", "tet_edge_mm": {"liver": 25.0, "diaphragm": 25.0},
-                 "tet_epsilon": {"liver": 5e-3, "diaphragm": 4e-3}, "tet_coarsen": {"liver": True, "diaphragm": False}},
+    "fast": {"tet_mesher": "gmsh", "tet_edge_mm": _each(25.0), "tet_boundary_vertices": _each(500)},
+    "fine": {"tet_mesher": "gmsh", "tet_edge_mm": _each(15.0), "tet_boundary_vertices": _each(1000)},
+    "ftetwild": {"tet_mesher": "ftetwild", "tet_edge_mm": _each(25.0),
+                 "tet_epsilon": {o: organs.organ(o).ftetwild_epsilon for o in TETRAHEDRAL_ORGANS},
+                 "tet_coarsen": {o: organs.organ(o).ftetwild_coarsen for o in TETRAHEDRAL_ORGANS}},
 }
 #: The mesher names of ``PrepareSettings.tet_mesher``.
 TET_MESHERS = ("gmsh", "ftetwild")
