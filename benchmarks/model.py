@@ -208,9 +208,10 @@ def main() -> int:
     for organ, (nn, nl, na, t) in stages.items():
         print(f"   {organ:<10} {nn:>6} {nl:>6} {na:>6} " + " ".join(f"{t[k]:>11.3f}" for k in names))
     med_fast, min_fast = _timed(lambda: model.run(p), args.repeats)
-    slow = RespirationModel.from_patient(patient, backend="numpy")
-    med_np, min_np = _timed(lambda: slow.run(p), max(2, args.repeats // 5))
-    a, b = model.run(p), slow.run(p)
+    from _chainmail_numpy import NumpyKernel
+
+    med_np, min_np = _with_kernel(NumpyKernel(), lambda: _timed(lambda: model.run(p), max(2, args.repeats // 5)))
+    a, b = model.run(p), _with_kernel(NumpyKernel(), lambda: model.run(p))
     diff = max(np.abs(a.surfaces[o] - b.surfaces[o]).max() for o in a.surfaces)
     base = _baseline_kernel(args.baseline)
     print(f"   {'kernel':<34} {'median ms':>10} {'min ms':>10} {'x fast':>8}")

@@ -18,7 +18,7 @@ import os
 import time
 from pathlib import Path
 
-from ._checks import whole_number
+from ._validation import whole_number
 from ._io import check_output
 from ._workers import usable_cores
 from .errors import OutputExistsError

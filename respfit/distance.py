@@ -21,23 +21,16 @@ import time
 
 import numpy as np
 
-from . import _distance as _k
+from . import _distance as kernels
 from .errors import InputError, SettingsError
+from ._validation import number, whole_number
 from .geometry import Surface, check_points
 
 __all__ = ["SurfaceDistance"]
 
 
 def _positive(name: str, value, *, allow_zero: bool = False) -> float:
-    if isinstance(value, bool):
-        raise SettingsError(f"{name}: got {value!r}, expected a number")
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise SettingsError(f"{name}: got {value!r}, expected a number") from None
-    if not math.isfinite(x) or x < 0 or (x == 0 and not allow_zero):
-        raise SettingsError(f"{name}: got {value!r}, expected a finite number {'>=' if allow_zero else '>'} 0")
-    return x
+    return number(name, value, low=0.0, low_open=not allow_zero, meaning="mm", error=SettingsError)
 
 
 
@@ -99,12 +92,10 @@ class SurfaceDistance:
         self.target = target
         self.cell_size = _positive("cell_size", cell_size)
         self.margin = _positive("margin", margin, allow_zero=True)
-        if not isinstance(leaf_size, (int, np.integer)) or isinstance(leaf_size, bool) or leaf_size < 1:
-            raise SettingsError(f"leaf_size: got {leaf_size!r}, expected an integer >= 1")
-        self.leaf_size = int(leaf_size)
+        self.leaf_size = whole_number("leaf_size", leaf_size, error=SettingsError)
         self.far_field = _positive("far_field", far_field)
         v, f = target.vertices, target.faces
-        self._tri = _k.triangle_table(v, f)
+        self._tri = kernels.triangle_table(v, f)
         t = v[f]
         self._tmin = np.ascontiguousarray(t.min(axis=1))
         self._tmax = np.ascontiguousarray(t.max(axis=1))
@@ -200,7 +191,7 @@ class SurfaceDistance:
 
         counts = np.concatenate(counts)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-        node, stream = _k.pack_tree(np.concatenate(child), int(np.prod(dims)), starts, counts,
+        node, stream = kernels.pack_tree(np.concatenate(child), int(np.prod(dims)), starts, counts,
                                     np.concatenate(tris), np.concatenate(lbs), np.ascontiguousarray(np.concatenate(gs)))
         return {"lo": lo, "dims": dims, "h": h, "node": node, "stream": stream}
 
@@ -219,7 +210,7 @@ class SurfaceDistance:
         parts = []
         offset = 0
         for a, b in zip(bounds[:-1], bounds[1:]):
-            start, count, dmin, ctri, clb, cg = _k.cell_candidates(
+            start, count, dmin, ctri, clb, cg = kernels.cell_candidates(
                 centres[a:b], r, parent[a:b], pstart, pcount, ptri, self._tri, slack, int(need[a:b].sum()))
             parts.append((start + offset, count, dmin, ctri.copy(), clb.copy(), cg.copy()))
             offset += len(ctri)
@@ -266,7 +257,7 @@ class SurfaceDistance:
         if not (np.array_equal(out._lo, lo) and np.array_equal(out._dims, dims) and out._h == h):
             raise InputError("SurfaceDistance.from_arrays: the grid (lo, dims, h) is not the one these settings "
                              "give for this target; rebuild with SurfaceDistance(target)")
-        if not _k.check_tree(out._node, int(np.prod(out._dims)), out._stream, len(target.faces)):
+        if not kernels.check_tree(out._node, int(np.prod(out._dims)), out._stream, len(target.faces)):
             raise InputError("SurfaceDistance.from_arrays: inconsistent arrays; rebuild with SurfaceDistance(target)")
         return out
 
@@ -295,14 +286,14 @@ class SurfaceDistance:
     def distance(self, points) -> np.ndarray:
         """Exact distance (n,) float64 mm from each point ((n, 3) world mm) to the target."""
         p = check_points("points", points)
-        d, _, _ = _k.query_points(p, *self._args(), False)
+        d, _, _ = kernels.query_points(p, *self._args(), False)
         return d
 
     def closest(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distances (n,) mm, closest points on the target (n, 3) world mm and the
         index (n,) int64 of the target triangle holding each (the first found on ties)."""
         p = check_points("points", points)
-        d, t, q = _k.query_points(p, *self._args(), True)
+        d, t, q = kernels.query_points(p, *self._args(), True)
         return d, q, t
 
 

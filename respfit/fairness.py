@@ -36,6 +36,11 @@ class FairTerms:
     reason: str
 
 
+#: An optimiser's fitness in a fair comparison (:func:`declared_terms`): the reference
+#: run's evolved weights, the plain fitness, or its own (adaptive or multi-objective).
+FITNESS_TERMS = ("evolved", "plain", "own")
+
+
 def declared_terms(optimizer_cls) -> tuple[str, bool]:
     """``(fitness, equal_evaluations)`` an optimiser class declares for a fair
     comparison: fitness ``"own"`` (adaptive or multi-objective optimisers),

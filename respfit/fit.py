@@ -29,7 +29,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Callable, Sequence
 
-from ._checks import whole_number
+from ._validation import whole_number
 from ._io import atomic_write_json, check_output
 from ._version import __version__
 from .checkpoints import CheckpointStore, checkpoint_dir, read_header

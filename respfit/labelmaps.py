@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Mapping
 
 from . import organs
+from ._validation import did_you_mean, is_whole_number
 from .errors import InputError
 
 #: Organs that become meshes in a bundle (:mod:`respfit.organs`).
@@ -188,7 +189,7 @@ def _as_values(organ: str, raw, source: str) -> tuple[int, ...]:
     items = raw if isinstance(raw, (list, tuple)) else [raw]
     values = []
     for item in items:
-        if isinstance(item, bool) or not isinstance(item, int) or item < 0:
+        if not is_whole_number(item) or item < 0:
             raise InputError(
                 f"label map {source}: organ {organ!r} has label value {item!r}; "
                 "label values must be non-negative integers, e.g. \"liver\": [5]"
@@ -233,9 +234,8 @@ def load_label_map(spec: str | os.PathLike | None) -> LabelMap:
     organs: dict[str, tuple[int, ...]] = {}
     for organ, raw in data.items():
         if organ not in KNOWN_ORGANS:
-            raise InputError(
-                f"label map {path}: unknown organ {organ!r}; known organs are {', '.join(KNOWN_ORGANS)}"
-            )
+            raise InputError(f"label map {path}: unknown organ {organ!r}{did_you_mean(organ, KNOWN_ORGANS)}; "
+                             f"known organs are {', '.join(KNOWN_ORGANS)}")
         organs[organ] = _as_values(organ, raw, str(path))
     owner: dict[int, str] = {}
     for organ, values in organs.items():

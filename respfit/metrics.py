@@ -27,8 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _distance as _k
+from . import _distance as kernels
 from .distance import SurfaceDistance
+from ._validation import known_keys
 from .errors import InputError, SettingsError
 from .geometry import Surface, check_vertices
 from .quadrature import DEFAULT_RULE, Quadrature
@@ -122,7 +123,7 @@ class SurfaceMetric:
         v = check_vertices(vertices, q.faces)
         if self.field_of_view is not None:
             return self._clipped_moments(v, with_vertices)
-        area, s2, s1, dmax = _k.surface_moments(v, q.faces, q.face, q.bary, q.share_start, q.share_face,
+        area, s2, s1, dmax = kernels.surface_moments(v, q.faces, q.face, q.bary, q.share_start, q.share_face,
                                                 q.share_weight, with_vertices, q.used_vertices, *self.distance._args())
         if not area > 0.0:
             raise InputError("vertices: the surface has zero area; E_RMS is undefined")
@@ -184,9 +185,7 @@ def _distance_options(options: dict | None) -> dict:
     if options is not None and not isinstance(options, dict):
         raise SettingsError(f"distance_options: expected a dict of SurfaceDistance settings, got {type(options).__name__}")
     options = dict(options or {})
-    unknown = sorted(set(options) - set(_DISTANCE_OPTIONS))
-    if unknown:
-        raise SettingsError(f"distance_options: unknown setting(s) {unknown}; valid names are {list(_DISTANCE_OPTIONS)}")
+    known_keys("distance_options", options, tuple(_DISTANCE_OPTIONS), what="setting", error=SettingsError)
     return options
 
 

@@ -28,7 +28,7 @@ from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 
-from ._checks import whole_number
+from ._validation import whole_number
 from ._workers import init_worker, stop_workers, submit_quietly, usable_cores, worker_died
 
 __all__ = ["SerialEvaluator", "ProcessPoolEvaluator", "ExecutorEvaluator", "default_workers", "evaluator_for"]

@@ -40,6 +40,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from ._validation import is_whole_number
 from .errors import BundleError, InputError
 from .geometry import Embedding, Surface, TetMesh
 from .imaging import ImageGeometry
@@ -347,7 +348,7 @@ def _check_structure(where: Path, m: dict) -> None:
 
 
 def _is_count(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+    return is_whole_number(v) and v >= 0
 
 
 def _validate(path: Path, manifest: dict, digest: str, *, verify_hashes: bool) -> Patient:

@@ -34,6 +34,7 @@ Frames and units: points (n, 3) float64, world mm (LPS); weights mm^2.
 
 from __future__ import annotations
 
+from ._validation import choice, whole_number
 from dataclasses import dataclass
 
 import numpy as np
@@ -140,10 +141,8 @@ class Quadrature:
     """
 
     def __init__(self, faces, *, rule: str = DEFAULT_RULE, subdivisions: int = 1):
-        if not isinstance(rule, str) or rule not in RULES:
-            raise SettingsError(f"rule: got {rule!r}, expected one of {list(RULES)}")
-        if not isinstance(subdivisions, (int, np.integer)) or isinstance(subdivisions, bool) or subdivisions < 1:
-            raise SettingsError(f"subdivisions: got {subdivisions!r}, expected an integer >= 1")
+        choice("rule", rule, tuple(RULES), error=SettingsError)
+        subdivisions = whole_number("subdivisions", subdivisions, error=SettingsError)
         if isinstance(faces, Surface):
             raise InputError("faces: got a Surface; pass its faces (surface.faces), the connectivity that stays fixed")
         try:

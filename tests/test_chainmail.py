@@ -2,8 +2,8 @@
 
 The oracle below is written for reading, not speed: Python lists and floats, a full
 Jacobi sweep over every node, no work lists. It follows the algorithm of
-respfit/model/chainmail.py's module docstring step by step; the fast kernel (numba)
-and the numpy backend must both match it to 1e-9 mm on every test mesh.
+respfit/model/chainmail.py's module docstring step by step; the kernel (numba) must
+match it to 1e-9 mm on every test mesh.
 """
 
 from __future__ import annotations
@@ -212,17 +212,15 @@ DEFAULT_CASES = [("sphere", "soft"), ("box", "push"), ("cylinder", "conflict")]
 
 @pytest.mark.parametrize("name, kind", [c if c in DEFAULT_CASES else pytest.param(*c, marks=pytest.mark.slow)
                                         for c in ALL_CASES])
-def test_fast_kernel_and_numpy_backend_match_the_oracle(meshes, name, kind):
+def test_the_kernel_matches_the_oracle(meshes, name, kind):
     mesh = meshes[name]
     g = cm.LinkGraph.from_tetmesh(mesh)
     weight, target, c, s, h = _scenario(mesh, kind)
     ref = oracle_solve(mesh.nodes, g.links, weight, target, c, s, h, lipschitz=g.lipschitz)
     fast = cm.solve(g, weight=weight, target=target, compression=c, stretch=s, shear=h)
-    slow = cm.solve(g, weight=weight, target=target, compression=c, stretch=s, shear=h, backend="numpy")
     moved = np.abs(ref - mesh.nodes).max()
     assert moved > 0.5  # the scenario does something
     assert np.abs(fast.positions - ref).max() < 1e-9
-    assert np.abs(slow.positions - ref).max() < 1e-9
     assert fast.sweeps == cm.DEFAULT_SWEEPS and fast.spread_sweeps == cm.DEFAULT_SPREAD_SWEEPS  # the fixed counts
 
 
@@ -357,9 +355,8 @@ def test_bad_inputs_are_clear_errors(meshes):
         cm.solve(g, **{**ok, "compression": 1.5})
     with pytest.raises(InputError, match="stretch must be >= 0"):
         cm.solve(g, **{**ok, "stretch": -0.1})
-    with pytest.raises(SettingsError, match="valid names: sweeps, spread_sweeps"):
+    with pytest.raises(SettingsError, match="unknown setting 'sweep' \\(did you mean 'sweeps'\\?\\); "
+                                             "valid settings: sweeps, spread_sweeps"):
         cm.solve(g, **ok, sweep=3)
-    with pytest.raises(SettingsError, match="backend"):
-        cm.solve(g, **ok, backend="cuda")
     with pytest.raises(InputError, match="zero rest length"):
         cm.LinkGraph.from_links(np.zeros((2, 3)), [[0, 1]])

@@ -34,8 +34,8 @@ def test_demo_runs_the_pipeline_end_to_end(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--budget", "0"], "--budget must be a whole number >= 1, got 0"),
-    (["--workers", "0"], "--workers must be a whole number >= 1, got 0"),
+    (["--budget", "0"], "--budget: expected a whole number >= 1, got 0"),
+    (["--workers", "0"], "--workers: expected a whole number >= 1, got 0"),
 ])
 def test_bad_demo_arguments_are_refused_before_any_work(tmp_path, capsys, args, message):
     # --budget 0 once ran phantom and prepare, then failed, leaving a folder that

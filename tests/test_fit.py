@@ -167,9 +167,9 @@ def test_fairness_weights_and_csv(adaptive_result, toy_bundle, tmp_path, capsys)
 def test_settings_are_parsed_and_checked():
     assert parse_settings("adaptive-ea", ["population_size=30", "sigma_max=0.3", "fit_min=none"]) == {
         "population_size": 30, "sigma_max": 0.3, "fit_min": None}
-    with pytest.raises(SettingsError, match="has no setting 'populaton'.*population_size"):
-        parse_settings("adaptive-ea", ["populaton=3"])
-    with pytest.raises(SettingsError, match="population_size=lots: expected a int"):
+    with pytest.raises(SettingsError, match="has no setting 'populaton_size' \\(did you mean 'population_size'\\?\\)"):
+        parse_settings("adaptive-ea", ["populaton_size=3"])
+    with pytest.raises(SettingsError, match="population_size=lots: expected an integer"):
         parse_settings("adaptive-ea", ["population_size=lots"])
     with pytest.raises(SettingsError, match="expected KEY=VALUE"):
         parse_settings("adaptive-ea", ["population_size"])
@@ -183,7 +183,7 @@ def test_bad_input_is_a_clear_error(toy_bundle, tmp_path, capsys, monkeypatch):
         (["fit", b, "--state", "phase07"], "no state 'phase07'; its states are inhale, exhale"),
         (["fit", b, "--state", "inhale"], "is the reference"),
         (["fit", b, "--set", "sigma_min=-1"], "sigma_min"),
-        (["fit", b, "--budget", "0"], "--budget must be a whole number >= 1"),
+        (["fit", b, "--budget", "0"], "--budget: expected a whole number >= 1"),
         (["fit", str(tmp_path)], "no patient.json"),
         (["fit", b, "-o", "x.txt"], "must end in .json"),
     ]
@@ -201,7 +201,7 @@ def test_bad_input_is_a_clear_error(toy_bundle, tmp_path, capsys, monkeypatch):
     ({"optimizer": "nelder-mead", "weights": (1, 2, 3)}, SettingsError, "weights: got 3 values; expected 2"),
     ({"optimizer": "nelder-mead", "weights": "ab"}, SettingsError, "expected a finite weight"),
     ({"optimizer": "nelder-mead", "weights": {"liver": 1}}, SettingsError, "missing diaphragm"),
-    ({"model_settings": {"foo": 1}}, SettingsError, "unknown model setting"),
+    ({"model_settings": {"foo": 1}}, SettingsError, "model settings: unknown setting 'foo'"),
     ({"model_settings": [1]}, InputError, "model_settings: expected a dict"),
     ({"progress": 3}, InputError, "progress: expected a function"),
     ({"violation_penalty": -1.0}, InputError, "--violation-penalty: expected a number >= 0"),

@@ -211,7 +211,7 @@ def test_bad_vertices_are_input_errors():
 
 def test_bad_settings_list_the_valid_values():
     s = small_blob()
-    with pytest.raises(SettingsError, match="'midpoints', 'dunavant3'"):
+    with pytest.raises(SettingsError, match="expected one of centroid, midpoints, dunavant3"):
         Quadrature(s.faces, rule="dunavant4")
     with pytest.raises(SettingsError, match="subdivisions"):
         Quadrature(s.faces, subdivisions=0)
@@ -219,7 +219,7 @@ def test_bad_settings_list_the_valid_values():
         SurfaceDistance(s, cell_size=-1)
     with pytest.raises(SettingsError, match="margin"):
         SurfaceDistance(s, margin=float("nan"))
-    with pytest.raises(SettingsError, match="valid names are"):
+    with pytest.raises(SettingsError, match="valid settings: "):
         SurfaceMetric(s.faces, s, distance_options={"cellsize": 1.0})
     with pytest.raises(TypeError):
         SurfaceDistance(s, 1.0)  # options are keyword-only
@@ -272,7 +272,7 @@ def test_wrong_argument_types_are_clear_errors():
         SurfaceMetric(s.faces, acc, rule=["midpoints"])
     with pytest.raises(SettingsError, match="distance_options: expected a dict"):
         SurfaceMetric(s.faces, s, distance_options="x")
-    with pytest.raises(SettingsError, match="cell_size: got True"):
+    with pytest.raises(SettingsError, match="cell_size: expected a number > 0 .mm., got True"):
         SurfaceDistance(s, cell_size=True)
     with pytest.raises(SettingsError, match="only used when target is a Surface"):
         surface_error(s, acc, distance_options={"cell_size": 5.0})

@@ -401,7 +401,7 @@ def test_bad_bounds_are_clear_errors(bounds, words):
 @pytest.mark.parametrize("kwargs, words", [
     ({"seed": -1}, "seed: got -1"), ({"seed": 1.5}, "seed: got 1.5"), ({"seed": [1, 2]}, "seed: got [1, 2]"),
     ({"stagnation": True}, "stagnation: got True"), ({"target": "a"}, "target: got 'a'"),
-    ({"max_generations": 0}, "max_generations: got 0"), ({"callbacks": [1]}, "callbacks: got 1"),
+    ({"max_generations": 0}, "max_generations: expected a whole number >= 1 (or None), got 0"), ({"callbacks": [1]}, "callbacks: got 1"),
 ])
 def test_bad_run_arguments_are_clear_errors(kwargs, words):
     # these reached numpy (or failed mid-run); a list seed ran but was recorded as

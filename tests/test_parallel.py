@@ -55,7 +55,7 @@ def test_worker_counts_default_to_the_usable_cores():
     pool = evaluator_for(None)
     assert pool.workers == usable_cores()
     pool.close()
-    with pytest.raises(InputError, match="workers must be a whole number >= 1, got 0"):
+    with pytest.raises(InputError, match="workers: expected a whole number >= 1, got 0"):
         evaluator_for(0)
 
 

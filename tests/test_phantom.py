@@ -7,6 +7,7 @@ the full-size figures are in benchmarks/phantom.py.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import nibabel as nib
@@ -321,16 +322,16 @@ def test_tiny_scale_and_in_memory_images():
 # ---- errors ----------------------------------------------------------------------------
 
 BAD_OPTIONS = [
-    (dict(case="F"), "valid cases are A, B, C, D, E"),
-    (dict(scale=0.0), "0 < scale <= 1"),
-    (dict(scale=-0.5), "0 < scale <= 1"),
-    (dict(scale=1.5), "0 < scale <= 1"),
-    (dict(phases=1), "from 2 to"),
-    (dict(label_noise=1.0), "0 <= P < 1"),
-    (dict(label_noise=-0.1), "0 <= P < 1"),
-    (dict(motion="chainmail"), "valid motions are analytic, model"),
-    (dict(label_map="nnunet"), "valid label maps are respfit, totalsegmentator"),
-    (dict(seed=-1), "non-negative integer"),
+    (dict(case="F"), "phantom case: got 'F'; expected one of A, B, C, D, E"),
+    (dict(scale=0.0), "phantom scale: expected a number in (0, 1]"),
+    (dict(scale=-0.5), "phantom scale: expected a number in (0, 1]"),
+    (dict(scale=1.5), "phantom scale: expected a number in (0, 1]"),
+    (dict(phases=1), "phantom phases: expected a whole number in [2, "),
+    (dict(label_noise=1.0), "phantom label noise: expected a number in [0, 1)"),
+    (dict(label_noise=-0.1), "phantom label noise: expected a number in [0, 1)"),
+    (dict(motion="chainmail"), "expected one of analytic, model"),
+    (dict(label_map="nnunet"), "expected one of respfit, totalsegmentator"),
+    (dict(seed=-1), "phantom seed: expected a whole number >= 0, got -1"),
     (dict(four_d=True), "breath-hold pair"),
 ]
 
@@ -340,7 +341,7 @@ CLI_FLAGS = {"case": "--case", "scale": "--scale", "phases": "--phases", "label_
 
 @pytest.mark.parametrize("options, message", BAD_OPTIONS)
 def test_bad_options_are_clear_library_errors(tmp_path, options, message):
-    with pytest.raises(InputError, match=message.replace("(", r"\(")):
+    with pytest.raises(InputError, match=re.escape(message)):
         make_phantom(tmp_path / "x", **options)
     assert not (tmp_path / "x").exists()
 

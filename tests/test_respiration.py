@@ -234,7 +234,7 @@ def test_bad_parameters_and_settings_are_clear_errors(model, patient):
         model.simulate(bad)
     with pytest.raises(InputError, match="use simulate_batch"):
         model.run(np.tile(params(), (2, 1)))
-    with pytest.raises(SettingsError, match="valid names: membership, ramp_mm, sweeps"):
+    with pytest.raises(SettingsError, match="did you mean .sweeps.*valid settings: membership, ramp_mm, sweeps"):
         RespirationModel.from_patient(patient, sweep=3)
     with pytest.raises(SettingsError, match="membership"):
         RespirationModel.from_patient(patient, membership="fuzzy")

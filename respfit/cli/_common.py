@@ -35,6 +35,7 @@ def open_bundle(args):
 def parse_settings(optimizer: str, pairs: Sequence[str]) -> dict[str, Any]:
     """``--set KEY=VALUE`` pairs -> typed optimiser settings, checked against the
     optimiser's settings table (unknown keys and bad values list the valid ones)."""
+    from .._validation import did_you_mean
     from ..errors import SettingsError
     from ..optimizers import get_optimizer_class
 
@@ -49,7 +50,8 @@ def parse_settings(optimizer: str, pairs: Sequence[str]) -> dict[str, Any]:
             raise SettingsError(f"--set {pair!r}: expected KEY=VALUE, e.g. --set population_size=100; "
                                 f"the settings of {optimizer} are: {valid}")
         if key not in table:
-            raise SettingsError(f"--set {key}: {optimizer} has no setting {key!r}; its settings are: {valid}")
+            raise SettingsError(f"--set {key}: {optimizer} has no setting {key!r}{did_you_mean(key, table)}; "
+                                f"its settings are: {valid}")
         setting = table[key]
         try:
             if text.lower() in ("none", "null") and setting.optional:
@@ -61,7 +63,7 @@ def parse_settings(optimizer: str, pairs: Sequence[str]) -> dict[str, Any]:
             else:
                 value = setting.type(text)
         except ValueError:
-            raise SettingsError(f"--set {key}={text}: expected a {setting.type.__name__} "
+            raise SettingsError(f"--set {key}={text}: expected {setting.type_text()} "
                                 f"({setting.range_text()}); {setting.meaning}") from None
         out[key] = value
     cls(**out).validated_settings()  # ranges and relations between settings

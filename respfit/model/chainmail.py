@@ -38,8 +38,7 @@ smooth-membership setting of the respiration model). The solve has four stages:
    placement: they are not run to convergence, so changing their count changes the
    model where hard constraints conflict, as changing the placement rule would
    (measured on the demo phantom: 10 -> 20 sweeps moves nodes by 1.4 mm median, 3.4 mm
-   at most over 30 random vectors; the previous version's 32 -> 64 moved them by 0.8
-   and 1.8 mm); the doubling criterion applies to the relaxation.
+   at most over 30 random vectors); the doubling criterion applies to the relaxation.
 4. *Relaxation.* A fixed number (``sweeps``, :data:`DEFAULT_SWEEPS` = 16) of
    order-independent Jacobi (degree-preconditioned gradient) sweeps with constant
    Nesterov momentum on the strongly convex energy
@@ -69,28 +68,25 @@ boundary conditions alone; no node can act on it). With conflicting hard constra
 the relaxation spreads the conflict over the free nodes between them (least squares,
 pulled toward the ChainMail placement).
 
-Why these counts (measured on the demo phantom): the previous version ran the
-relaxation to convergence at eps = 0.02 (45 to 110 sweeps, cap 400) after 32 plain
-spreading sweeps: 39 to 41 ms per simulation at 3,018 + 2,090 nodes. A larger pull
-conditions the problem so that 16 sweeps are converged to the tolerance above (0.02
-needs about 80 for the same; 12 sweeps at 0.5 leave up to 0.013 mm after momentum
-spreading). The spreading decides the feasible residual (the relaxation at 0.5 removes
-little of it): worst over twelve meshes, 8 plain sweeps 0.16 mm, 16 plain 0.11, 16
-over-relaxed 0.082, 10 over-relaxed with momentum 0.063. Placement passes beyond 4
-change nothing measurable. The pull changes the model: with conflicting constraints
-the conflict is spread over fewer nodes (the hand-chosen set of benchmarks/model.py
-moves by up to about 1 mm against the previous version).
+Why these counts (measured on the demo phantom): a relaxation run to convergence at a
+weak pull (eps = 0.02) needs 45 to 110 sweeps and about 40 ms per simulation at 3,018
++ 2,090 nodes; the pull of 0.5 conditions the problem so that 16 sweeps are converged
+to the tolerance above (0.02 needs about 80 for the same; 12 sweeps at 0.5 leave up
+to 0.013 mm after momentum spreading). The spreading decides the feasible residual
+(the relaxation at 0.5 removes little of it): worst over twelve meshes, 8 plain
+sweeps 0.16 mm, 16 plain 0.11, 16 over-relaxed 0.082, 10 over-relaxed with momentum
+0.063. Placement passes beyond 4 change nothing measurable. The pull is part of the
+model: with conflicting constraints a stronger pull spreads the conflict over fewer
+nodes.
 
-Two implementations of the same arithmetic: :func:`solve` (numba, the fast path) and
-a numpy one (``backend="numpy"``: spreading and relaxation vectorised over all links,
-the inherently sequential placement a Python loop), kept for measurement against it
-in ``benchmarks/model.py``; the plain reference oracle lives in
-``tests/test_chainmail.py``. The three agree to 1e-10 mm (the tests require 1e-9).
+:func:`solve` is numba-compiled; a plain Python reference lives in
+``tests/test_chainmail.py`` (the two agree to 1e-9 mm) and a vectorised numpy one in
+``benchmarks/_chainmail_numpy.py`` (for measurement).
 
 Cost: one pass of placement, then 26 sweeps over the links with a non-hard end,
 packed once per solve into contiguous records (each link's correction is computed once
 and added to both ends, in link order, so each node sums its links in neighbour order
-as the oracle does): about 6 to 7 ns per link and sweep on a 2-core x86-64 machine. After its
+as the oracle does): about 6 to 7 ns per link and sweep on an x86-64 core. After its
 first sweep each stage evaluates only the links that were violated then or that touch
 a node that has moved since (an exact work list: the other links join nodes still
 where they started, so they add nothing); measured, it makes the relaxation 1.2 to 2.9
@@ -98,8 +94,8 @@ times faster and the spreading up to 1.9 times. Liver + diaphragm of phantom cas
 the default preparation (gmsh, 25 mm: 558 + 576 nodes, 2,617 + 2,860 links): about
 0.95 ms per simulation on one core (1,055 per second over 200 uniform random vectors);
 with fTetWild at 15 mm and a 3e-3 envelope (1,335 + 1,173 nodes,
-7,294 + 5,659 links) about 2.6 ms; at 20 mm edges and the older 1e-3 envelope (3,018 +
-2,090 nodes) about 5.5 to 6 ms. The time is proportional to the number of links
+7,294 + 5,659 links) about 2.6 ms; at 20 mm edges and a 1e-3 envelope (3,018 + 2,090
+nodes) about 5.5 to 6 ms. The time is proportional to the number of links
 (benchmarks/model.py prints it per stage).
 """
 
@@ -110,6 +106,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._jit import kernel
+from .._validation import known_keys, number, whole_number
 from ..errors import InputError, SettingsError
 
 #: The fixed number of relaxation sweeps (part of the model's definition). With the
@@ -149,7 +146,6 @@ SPREAD_MOMENTUM = 0.5
 #: A non-hard node displaced by more than this (mm) counts as moved.
 MOVED_EPS = 1e-6
 
-BACKENDS = ("numba", "numpy")
 
 
 @dataclass(frozen=True, eq=False)
@@ -668,140 +664,6 @@ def _residual_numba(x, links, directions, lo, hi, rad, hard, eps2):
     return np.sqrt(worst), np.sqrt(worst_hard), count
 
 
-# --------------------------------------------------------------------------- numpy
-
-
-def _correction_np(d, u, lo, hi, rad):
-    """Vectorised :func:`_correction`: corrections (m, 3) and squared lengths (m,)."""
-    a = np.einsum("ij,ij->i", d, u)
-    perp = d - a[:, None] * u
-    p2 = np.einsum("ij,ij->i", perp, perp)
-    da = np.clip(a, lo, hi) - a
-    over = p2 > rad * rad
-    f = np.zeros_like(p2)
-    p = np.sqrt(p2[over])
-    f[over] = rad[over] / p - 1.0
-    v2 = da * da
-    v2[over] += (p - rad[over]) ** 2
-    c = da[:, None] * u + f[:, None] * perp
-    return c, v2
-
-
-def _bfs_order_np(graph: LinkGraph, hard: np.ndarray) -> np.ndarray:
-    """The BFS order of :func:`_levels` (hard nodes in index order, then discovery
-    order scanning each node's CSR neighbours), level by level in numpy."""
-    n = graph.n_nodes
-    seen = hard.copy()
-    frontier = np.flatnonzero(hard)
-    out = [frontier]
-    indptr, nbr = graph.indptr, graph.neighbours
-    while len(frontier):
-        starts, ends = indptr[frontier], indptr[frontier + 1]
-        counts = ends - starts
-        idx = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
-        cand = nbr[idx]
-        cand = cand[~seen[cand]]
-        _, first = np.unique(cand, return_index=True)
-        frontier = cand[np.sort(first)]
-        seen[frontier] = True
-        out.append(frontier)
-    return np.concatenate(out) if n else np.zeros(0, dtype=np.int64)
-
-
-def _solve_numpy(graph, lim_e, lo, hi, rad, weight, target, placement_iterations, spread_sweeps, sweeps, eps2, eps_reg,
-                 momentum, soft2):
-    n = graph.n_nodes
-    hard = weight >= 1.0
-    free = ~hard
-    order = _bfs_order_np(graph, hard)
-    indptr, nbr, ue = graph.indptr, graph.neighbours, graph.entry_directions
-    lo_e, hi_e, rad_e = lim_e[:, 0], lim_e[:, 1], lim_e[:, 2]
-    x = graph.rest.copy()
-    x[hard] = target[hard]
-    soft = (weight > 0) & free
-    kappa = np.zeros(n)
-    kappa[soft] = weight[soft] / (1.0 - weight[soft])
-    # placement: inherently sequential (each node reads the nodes placed before it, and
-    # each projection the result of the previous one), so this part is a Python loop
-    placed = hard.copy()
-    for j in order:
-        if hard[j]:
-            continue
-        e = np.arange(indptr[j], indptr[j + 1])
-        e = e[placed[nbr[e]]]
-        y = graph.rest[j].copy()
-        xi = x[nbr[e]]
-        for _ in range(placement_iterations):
-            m = 0
-            for k in range(len(e)):
-                c, v = _correction_np((y - xi[k])[None, :], ue[e[k]][None, :], lo_e[e[k]:e[k] + 1],
-                                      hi_e[e[k]:e[k] + 1], rad_e[e[k]:e[k] + 1])
-                if v[0] > eps2:
-                    y = y + c[0]
-                    m += 1
-            if m == 0:
-                break
-        placed[j] = True
-        x[j] = weight[j] * target[j] + (1.0 - weight[j]) * y
-    level_out = ~np.isin(np.arange(n), order)
-    out = level_out & soft
-    x[out] = weight[out, None] * target[out] + (1.0 - weight[out, None]) * graph.rest[out]
-    # sweeps over the links with a non-hard end, vectorised; per-node sums by bincount
-    links = graph.links
-    act = ~(hard[links[:, 0]] & hard[links[:, 1]])
-    la, lb = links[act, 0], links[act, 1]
-    u, llo, lhi, lrad = graph.directions[act], lo[act], hi[act], rad[act]
-
-    def link_corrections(pos):
-        c, v = _correction_np(pos[lb] - pos[la], u, llo, lhi, lrad)
-        bad = v > eps2
-        return c * bad[:, None], v, bad
-
-    def node_sums(ca, cb):
-        return np.stack([np.bincount(la, weights=ca[:, k], minlength=n) + np.bincount(lb, weights=cb[:, k], minlength=n)
-                         for k in range(3)], axis=1)
-
-    # spreading (Jacobi, mean correction of the violated links, soft counts)
-    share_b = np.where(hard[la], 1.0, 0.5)[:, None]
-    share_a = np.where(hard[lb], 1.0, 0.5)[:, None]
-    spread_done = 0
-    still = 0
-    xp = x.copy()
-    for _ in range(spread_sweeps):
-        c, v, bad = link_corrections(x)
-        w = np.where(bad, np.minimum(1.0, v / soft2), 0.0)
-        g = node_sums(-share_a * c, share_b * c)
-        m = np.maximum(1.0, np.bincount(la, weights=w, minlength=n) + np.bincount(lb, weights=w, minlength=n))
-        new = x.copy()
-        new[free] = x[free] + SPREAD_OMEGA * g[free] / m[free, None] + SPREAD_MOMENTUM * (x[free] - xp[free])
-        spread_done += 1
-        still = still + 1 if np.array_equal(new, x) else 0
-        xp, x = x, new
-        if still == 2:
-            break
-    # relaxation: a fixed number of accelerated, regularised Jacobi gradient steps
-    deg = np.diff(indptr).astype(np.float64)
-    step = np.zeros(n)
-    has = deg > 0
-    step[has] = 1.0 / ((graph.lipschitz + eps_reg + kappa[has]) * deg[has])
-    x0 = x.copy()
-    y = x.copy()
-    done = 0
-    for _ in range(sweeps):
-        c, _v, _bad = link_corrections(y)
-        g = node_sums(-c, c)
-        g -= (eps_reg * deg)[:, None] * (y - x0)
-        g += np.where((kappa > 0)[:, None], (kappa * deg)[:, None] * (target - y), 0.0)
-        xn = x.copy()
-        xn[free] = y[free] + step[free, None] * g[free]
-        yn = xn + momentum * (xn - x)
-        done += 1
-        if np.array_equal(xn, x) and np.array_equal(yn, y):
-            break
-        x, y = xn, yn
-    return x, spread_done, done
-
-
 # --------------------------------------------------------------------------- API
 
 
@@ -828,40 +690,30 @@ class SolverSettings:
     spread_sweeps : the fixed number of Jacobi spreading sweeps (:data:`DEFAULT_SPREAD_SWEEPS`);
     placement_iterations : cyclic projections per node in the placement;
     regularisation : eps, the pull toward the spread placement in the relaxation
-    (:data:`REGULARISATION`);
-    backend : "numba" (fast) or "numpy" (same arithmetic, for measurement).
+    (:data:`REGULARISATION`).
     """
 
     sweeps: int = DEFAULT_SWEEPS
     spread_sweeps: int = DEFAULT_SPREAD_SWEEPS
     placement_iterations: int = DEFAULT_PLACEMENT_ITERATIONS
     regularisation: float = REGULARISATION
-    backend: str = "numba"
 
     def __post_init__(self):
         for name, minimum in (("sweeps", 0), ("spread_sweeps", 0), ("placement_iterations", 1)):
-            value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
-                raise SettingsError(f"ChainMail {name}: expected an integer >= {minimum}, got {value!r}")
-            object.__setattr__(self, name, int(value))
-        reg = self.regularisation
-        if not isinstance(reg, (int, float, np.floating)) or isinstance(reg, bool) or not (0.0 < float(reg) <= 1.0):
-            raise SettingsError(f"ChainMail regularisation: expected a number in (0, 1], got {reg!r}")
-        object.__setattr__(self, "regularisation", float(reg))
-        if self.backend not in BACKENDS:
-            raise SettingsError(f"ChainMail backend: {self.backend!r} is not one of {', '.join(BACKENDS)}")
+            object.__setattr__(self, name, whole_number(f"ChainMail {name}", getattr(self, name), low=minimum,
+                                                        error=SettingsError))
+        object.__setattr__(self, "regularisation", number("ChainMail regularisation", self.regularisation, low=0.0,
+                                                          high=1.0, low_open=True, error=SettingsError))
+
+    @classmethod
+    def from_options(cls, **options) -> "SolverSettings":
+        """The documented defaults with ``options`` (names as in :data:`SETTING_NAMES`);
+        an unknown name is a :class:`SettingsError` naming the closest valid one."""
+        known_keys("ChainMail settings", options, SETTING_NAMES, what="setting", error=SettingsError)
+        return cls(**options)
 
 
-SETTING_NAMES = ("sweeps", "spread_sweeps", "placement_iterations", "regularisation", "backend")
-
-
-def settings(**overrides) -> SolverSettings:
-    """Solver settings: the documented defaults with ``overrides`` (names as in
-    :class:`SolverSettings`); an unknown name is a :class:`SettingsError` listing the valid ones."""
-    unknown = sorted(set(overrides) - set(SETTING_NAMES))
-    if unknown:
-        raise SettingsError(f"unknown ChainMail setting(s) {', '.join(unknown)}; valid names: {', '.join(SETTING_NAMES)}")
-    return SolverSettings(**overrides)
+SETTING_NAMES = ("sweeps", "spread_sweeps", "placement_iterations", "regularisation")
 
 
 def solve(
@@ -883,10 +735,10 @@ def solve(
     fixed nodes); soft nodes are pulled toward it; ignored for free nodes.
     compression, stretch, shear : c, s, h, fractions of rest length; scalars or (k,)
     per-link arrays.
-    solver : keyword settings of :func:`settings` (sweeps, spread_sweeps,
-    placement_iterations, regularisation, backend).
+    solver : keyword settings of :class:`SolverSettings` (sweeps, spread_sweeps,
+    placement_iterations, regularisation).
     """
-    opts = settings(**solver)
+    opts = SolverSettings.from_options(**solver)
     weight, target = _prepare_inputs(graph, weight, target)
     lo, hi, rad = (np.ascontiguousarray(a) for a in link_limits(graph, compression, stretch, shear))
     return solve_unchecked(graph, weight, target, lo, hi, rad, opts)
@@ -899,19 +751,9 @@ def solve_unchecked(graph: LinkGraph, weight, target, lo, hi, rad, opts: SolverS
     eps_reg = opts.regularisation
     q = eps_reg / (graph.lipschitz + eps_reg)
     momentum = (1.0 - np.sqrt(q)) / (1.0 + np.sqrt(q))
-    if opts.backend == "numba":
-        x, spread, done, worst, worst_hard, count, n_moved = _solve_numba(
-            graph.rest, graph.indptr, graph.neighbours, graph.link_of, graph.sign, graph.links, graph.directions,
-            lo, hi, rad, weight, target, opts.placement_iterations, opts.spread_sweeps, opts.sweeps, VIOLATION_EPS**2,
-            eps_reg, graph.lipschitz, momentum, SPREAD_SOFTNESS_MM**2, MOVED_EPS**2, SPREAD_OMEGA, SPREAD_MOMENTUM)
-    else:
-        lim_e = _entry_limits(graph.link_of, lo, hi, rad)
-        x, spread, done = _solve_numpy(graph, lim_e, lo, hi, rad, weight, target, opts.placement_iterations,
-                                       opts.spread_sweeps, opts.sweeps, VIOLATION_EPS**2, eps_reg, momentum,
-                                       SPREAD_SOFTNESS_MM**2)
-        hard = weight >= 1.0
-        worst, worst_hard, count = _residual_numba(x, graph.links, graph.directions, lo, hi, rad, hard, VIOLATION_EPS**2)
-        disp = x - graph.rest
-        n_moved = int(np.count_nonzero((np.einsum("ij,ij->i", disp, disp) > MOVED_EPS**2) & ~hard))
+    x, spread, done, worst, worst_hard, count, n_moved = _solve_numba(
+        graph.rest, graph.indptr, graph.neighbours, graph.link_of, graph.sign, graph.links, graph.directions,
+        lo, hi, rad, weight, target, opts.placement_iterations, opts.spread_sweeps, opts.sweeps, VIOLATION_EPS**2,
+        eps_reg, graph.lipschitz, momentum, SPREAD_SOFTNESS_MM**2, MOVED_EPS**2, SPREAD_OMEGA, SPREAD_MOMENTUM)
     return ChainMailResult(positions=x, residual=float(worst), residual_hard=float(worst_hard),
                            n_violated=int(count), n_moved=int(n_moved), spread_sweeps=int(spread), sweeps=int(done))

@@ -31,6 +31,7 @@ from typing import Mapping
 import numpy as np
 
 from .. import organs
+from .._validation import is_number, number
 from ..errors import InputError
 
 FRACTION = "fraction of rest length"
@@ -358,7 +359,7 @@ def load_params(path: str | os.PathLike, *, space: ParameterSpace | None = None,
         else:
             values[name] = entry
         v = values[name]
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
+        if not is_number(v):
             raise InputError(f"parameter file {str(path)!r}: {name} is {v!r}; expected a number")
     try:
         p = space.from_dict(values)
@@ -386,9 +387,8 @@ def near_bounds(x, space: ParameterSpace | None = None, *, tolerance: float = 0.
         p = _shape("parameter vector", x)
         if p.ndim != 1:
             raise InputError(f"near_bounds: expected one ({N_PARAMETERS},) vector, got shape {p.shape}")
-    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not 0.0 <= tolerance < 0.5:
-        raise InputError(f"near_bounds: tolerance {tolerance!r} must be a number in [0, 0.5) "
-                         "(a fraction of each range's width)")
+    number("near_bounds: tolerance", tolerance, low=0.0, high=0.5, high_open=True,
+           meaning="a fraction of each range's width")
     if not np.all(np.isfinite(p)):
         raise InputError("near_bounds: the parameter vector holds NaN or inf")
     margin = tolerance * space.span

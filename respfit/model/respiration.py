@@ -60,6 +60,7 @@ import numpy as np
 
 from .. import organs as organ_table
 from .._jit import kernel
+from .._validation import choice, known_keys, number
 from ..errors import BundleError, InputError, SettingsError
 from ..geometry import Embedding, Surface, TetMesh
 from . import chainmail as cm
@@ -97,12 +98,9 @@ class ModelSettings:
     solver: cm.SolverSettings = field(default_factory=cm.SolverSettings)
 
     def __post_init__(self):
-        if self.membership not in MEMBERSHIPS:
-            raise SettingsError(f"membership: {self.membership!r} is not one of {', '.join(MEMBERSHIPS)}")
-        r = self.ramp_mm
-        if isinstance(r, bool) or not isinstance(r, (int, float, np.floating)) or not (np.isfinite(r) and r > 0):
-            raise SettingsError(f"ramp_mm: expected a number > 0 (mm), got {r!r}")
-        object.__setattr__(self, "ramp_mm", float(r))
+        choice("membership", self.membership, MEMBERSHIPS, error=SettingsError)
+        object.__setattr__(self, "ramp_mm", number("ramp_mm", self.ramp_mm, low=0.0, low_open=True,
+                                                   meaning="mm", error=SettingsError))
 
     @classmethod
     def from_mapping(cls, options: dict | None) -> "ModelSettings":
@@ -115,11 +113,9 @@ class ModelSettings:
     @classmethod
     def from_options(cls, **options) -> "ModelSettings":
         """From keyword options (names in :data:`SETTING_NAMES`); an unknown name is an
-        error that lists the valid ones."""
-        unknown = sorted(set(options) - set(SETTING_NAMES))
-        if unknown:
-            raise SettingsError(f"unknown model setting(s) {', '.join(unknown)}; valid names: {', '.join(SETTING_NAMES)}")
-        solver = cm.settings(**{k: v for k, v in options.items() if k in cm.SETTING_NAMES})
+        error that names the closest valid one and lists them all."""
+        known_keys("model settings", options, SETTING_NAMES, what="setting", error=SettingsError)
+        solver = cm.SolverSettings.from_options(**{k: v for k, v in options.items() if k in cm.SETTING_NAMES})
         return cls(membership=options.get("membership", "hard"), ramp_mm=options.get("ramp_mm", DEFAULT_RAMP_MM),
                    solver=solver)
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
+from .._validation import number
 from . import chainmail as cm
 from .parameters import INDEX, N_PARAMETERS
 
@@ -59,8 +60,7 @@ def link_violations(model, params, simulation=None, *, tolerance_mm: float = DEF
 
     Returns ``{organ: {...} for each deformed organ, "all": {...}}`` of numbers.
     """
-    if isinstance(tolerance_mm, bool) or not isinstance(tolerance_mm, (int, float)) or not tolerance_mm >= 0:
-        raise InputError(f"link_violations: tolerance_mm must be a number >= 0 (mm), got {tolerance_mm!r}")
+    number("link_violations: tolerance_mm", tolerance_mm, low=0.0, meaning="mm")
     res = link_residuals(model, params, simulation)
     out = {o: _summary(r, tolerance_mm) for o, r in res.items()}
     out["all"] = _summary(np.concatenate(list(res.values())), tolerance_mm)

@@ -35,7 +35,6 @@ returns ``x``.
 
 from __future__ import annotations
 
-import difflib
 import math
 import numbers
 from dataclasses import dataclass
@@ -43,6 +42,7 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
+from .._validation import did_you_mean, is_number, is_whole_number
 from ..errors import InputError, RespfitError, SettingsError
 
 __all__ = [
@@ -101,6 +101,11 @@ class Setting:
     choices: tuple | None = None
     optional: bool = False
 
+    def type_text(self) -> str:
+        """The setting's type in words, with its article: ``an integer``, ``a number``."""
+        return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(
+            self.type, f"a {self.type.__name__}")
+
     def range_text(self) -> str:
         """The allowed values as text, e.g. ``[0, 1)`` or ``{center, random}``."""
         if self.choices is not None:
@@ -125,7 +130,7 @@ class Setting:
 
         def bad(why: str):
             return SettingsError(
-                f"{owner}: setting {self.name}={value!r} {why}; expected {self.type.__name__} in "
+                f"{owner}: setting {self.name}={value!r} {why}; expected {self.type_text()} in "
                 f"{self.range_text()} ({self.meaning})"
             )
 
@@ -134,14 +139,14 @@ class Setting:
                 raise bad("is not a boolean")
             return bool(value)
         if self.type is int:
-            if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-                if isinstance(value, numbers.Real) and float(value).is_integer() and not isinstance(value, bool):
+            if not is_whole_number(value):
+                if is_number(value) and float(value).is_integer():
                     value = int(value)
                 else:
                     raise bad("is not an integer")
             value = int(value)
         elif self.type is float:
-            if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+            if not is_number(value):
                 raise bad("is not a number")
             value = float(value)
             if math.isnan(value):
@@ -171,10 +176,7 @@ def validate_settings(table: tuple[Setting, ...], given: Mapping[str, Any], *, o
     names = [s.name for s in table]
     unknown = [k for k in given if k not in names]
     if unknown:
-        hints = []
-        for k in unknown:
-            close = difflib.get_close_matches(k, names, n=1)
-            hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+        hints = [f"{k!r}{did_you_mean(k, names)}" for k in unknown]
         raise SettingsError(
             f"{owner}: unknown setting{'s' if len(unknown) > 1 else ''} {', '.join(hints)}; "
             f"valid settings are: {', '.join(names) if names else '(none)'}"

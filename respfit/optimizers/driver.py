@@ -40,6 +40,7 @@ from typing import Any, Callable, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
+from .._validation import is_whole_number, whole_number
 from ..errors import InputError, RespfitError
 from .base import Optimizer, as_bounds, normalise_info
 
@@ -330,9 +331,7 @@ def load_checkpoint(path: str | os.PathLike) -> RunState:
 
 
 def _budget(budget) -> int:
-    if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
-        raise InputError(f"budget: got {budget!r}; expected a positive integer number of evaluations")
-    return int(budget)
+    return whole_number("budget", budget, meaning="evaluations")
 
 
 def run(optimizer: Optimizer, objective, *, budget: int, seed=None, stagnation: Stagnation | int | None = None,
@@ -360,10 +359,10 @@ def run(optimizer: Optimizer, objective, *, budget: int, seed=None, stagnation: 
         raise InputError(f"run: objective {objective!r} needs .bounds (d, 2) and .evaluate(X) -> (n, k); "
                          "wrap a function with FunctionObjective")
     if not (seed is None or isinstance(seed, np.random.Generator)
-            or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0)):
+            or (is_whole_number(seed) and seed >= 0)):
         raise InputError(f"seed: got {seed!r}; expected a whole number >= 0, None, or a numpy Generator")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    if isinstance(stagnation, (int, np.integer)) and not isinstance(stagnation, bool):
+    if is_whole_number(stagnation):
         stagnation = Stagnation(int(stagnation))
     elif stagnation is not None and not isinstance(stagnation, Stagnation):
         raise InputError(f"stagnation: got {stagnation!r}; expected a number of generations or a Stagnation rule")
@@ -372,9 +371,8 @@ def run(optimizer: Optimizer, objective, *, budget: int, seed=None, stagnation: 
             target = float(target)
         except (TypeError, ValueError):
             raise InputError(f"target: got {target!r}; expected a fitness value (a number) or None") from None
-    if max_generations is not None and (isinstance(max_generations, bool) or not isinstance(max_generations, (int, np.integer))
-                                        or max_generations < 1):
-        raise InputError(f"max_generations: got {max_generations!r}; expected a whole number >= 1 or None")
+    if max_generations is not None:
+        max_generations = whole_number("max_generations", max_generations, meaning="or None")
     callbacks = tuple(callbacks)
     for cb in callbacks:
         if not callable(cb):

@@ -37,8 +37,6 @@ voxels are cleared); the ribs are static (the motion vanishes outside the rib ca
 from __future__ import annotations
 
 import logging
-import math
-import numbers
 import os
 import time
 from dataclasses import dataclass, field
@@ -47,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import organs
+from .._validation import choice, number, whole_number
 from .._version import __version__
 from ..errors import InputError
 from ..labelmaps import RESPFIT_LABELS, TOTALSEGMENTATOR_LABELS
@@ -132,35 +131,21 @@ def case_grid(case: Case, scale: float) -> Grid:
     return Grid(size=size, spacing=spacing, origin=tuple(float(round(v, 3)) for v in origin))
 
 
-def _is_int(value) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
 def _validate(case, scale, motion, seed, label_noise, label_map, phases, four_d, model_params=None) -> tuple:
-    if not isinstance(case, str) or case.upper() not in CASES:
-        raise InputError(f"phantom case {case!r} is unknown; valid cases are {', '.join(CASES)} "
-                         "(A-C breath-hold, D-E 4D CT)")
-    case = case.upper()
-    if isinstance(scale, bool) or not isinstance(scale, numbers.Real) or not math.isfinite(scale) \
-            or not 0.0 < float(scale) <= 1.0:
-        raise InputError(f"phantom scale {scale!r} is out of range; expected a number with 0 < scale <= 1 "
-                         "(1 = the case's full grid, 0.25 = a quarter of its voxels along each axis)")
-    if motion not in MOTIONS:
-        raise InputError(f"phantom motion {motion!r} is unknown; valid motions are {', '.join(MOTIONS)}")
+    case = choice("phantom case", case.upper() if isinstance(case, str) else case, tuple(CASES))
+    scale = number("phantom scale", scale, low=0.0, high=1.0, low_open=True,
+                   meaning="1 = the case's full grid, 0.25 = a quarter of its voxels along each axis")
+    choice("phantom motion", motion, MOTIONS)
     if model_params is not None and motion != "model":
         raise InputError(f"phantom model parameters were given with motion {motion!r}; they are the true "
                          "parameters of motion 'model' (--motion model)")
-    if not _is_int(seed) or seed < 0:
-        raise InputError(f"phantom seed {seed!r} is invalid; expected a non-negative integer")
-    if isinstance(label_noise, bool) or not isinstance(label_noise, numbers.Real) \
-            or not math.isfinite(label_noise) or not 0.0 <= float(label_noise) < 1.0:
-        raise InputError(f"phantom label noise {label_noise!r} is out of range; expected a probability "
-                         "0 <= P < 1 (the chance that a boundary voxel is flipped)")
-    if label_map not in LABEL_MAPS:
-        raise InputError(f"phantom label map {label_map!r} is unknown; valid label maps are {', '.join(LABEL_MAPS)}")
-    if phases is not None and (not _is_int(phases) or not 2 <= phases <= _MAX_PHASES):
-        raise InputError(f"phantom phases {phases!r} is invalid; expected an integer from 2 to {_MAX_PHASES} "
-                         "(the number of 4D phases over one breathing cycle)")
+    seed = whole_number("phantom seed", seed, low=0)
+    label_noise = number("phantom label noise", label_noise, low=0.0, high=1.0, high_open=True,
+                         meaning="the chance that a boundary voxel is flipped")
+    choice("phantom label map", label_map, LABEL_MAPS)
+    if phases is not None:
+        phases = whole_number("phantom phases", phases, low=2, high=_MAX_PHASES,
+                              meaning="the number of 4D phases over one breathing cycle")
     if CASES[case].kind == "4d" and phases is None:
         phases = 10
     if four_d and phases is None:

@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import organs as organ_table
 from .. import patient as bundle
-from .._checks import whole_number
+from .._validation import whole_number
 from .._io import atomic_directory, atomic_write_json, check_new_output
 from .._workers import init_worker, stop_workers, worker_died
 from ..errors import InputError

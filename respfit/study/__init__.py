@@ -11,13 +11,13 @@ from __future__ import annotations
 
 from .graph import RunTask, paired_seed, run_terms, plan_runs, run_id
 from .run import STUDY_FILE, StudyError, StudyResult, run_study, security_from
-from .spec import ClusterSpec, OptimizerSpec, PatientSpec, StudySpec, load_study
+from .spec import ClusterSpec, MethodSpec, PatientSpec, StudySpec, load_study
 from .table import write_runs_csv
 
 __all__ = [
            "STUDY_FILE",
            "ClusterSpec",
-           "OptimizerSpec",
+           "MethodSpec",
            "PatientSpec",
            "RunTask",
            "StudyError",

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from .spec import OptimizerSpec, PatientSpec, StudySpec
+from .spec import MethodSpec, PatientSpec, StudySpec
 
 __all__ = ["RunTask", "run_terms", "paired_seed", "plan_runs", "run_id"]
 
@@ -35,7 +35,7 @@ class RunTask:
     run_id: str
     patient: str
     state: str
-    optimizer: OptimizerSpec
+    optimizer: MethodSpec
     seed: int
     bundle: Path
     study_dir: Path
@@ -51,7 +51,7 @@ class RunTask:
         return self.study_dir / "checkpoints" / self.run_id
 
 
-def paired_seed(spec: StudySpec, optimizer: OptimizerSpec, seed: int) -> int:
+def paired_seed(spec: StudySpec, optimizer: MethodSpec, seed: int) -> int:
     """The seed of the reference run a fairness run pairs with (the rule in
     :mod:`respfit.study.spec`): the same seed, or the first declared seed for
     ``pairing = "first-seed"`` and for deterministic optimisers (run once)."""
@@ -77,7 +77,7 @@ def plan_runs(spec: StudySpec, patient: PatientSpec, states, bundle: Path, study
     return tasks
 
 
-def run_terms(optimizer: OptimizerSpec, reference_run: dict | None) -> tuple[dict | None, int]:
+def run_terms(optimizer: MethodSpec, reference_run: dict | None) -> tuple[dict | None, int]:
     """(weights, budget) of a run under the fairness rules (docs/method.md section 7,
     :func:`respfit.fairness.fair_terms`): the reference run's final weights by organ
     for an optimiser whose class declares ``fair_fitness = "evolved"`` (else None: its

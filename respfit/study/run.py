@@ -236,7 +236,7 @@ def run_study(study: str | os.PathLike | StudySpec, output: str | os.PathLike | 
     spec = study if isinstance(study, StudySpec) else load_study(study)
     directory = Path(output) if output is not None else Path(f"study-{spec.source.stem}")
     if workers is not None:
-        from .._checks import whole_number
+        from .._validation import whole_number
 
         whole_number("--workers", workers)
     security = _check_cluster(scheduler=scheduler, workers=workers, security=security)  # before any file

@@ -58,10 +58,8 @@ pairs with the reference run of the first declared seed.
 
 from __future__ import annotations
 
-import difflib
 import hashlib
 import json
-import numbers
 import os
 import re
 import tomllib
@@ -70,14 +68,12 @@ from pathlib import Path
 from typing import Any
 
 from .._io import read_user_text
+from .._validation import boolean, did_you_mean, is_whole_number, whole_number
 from ..errors import InputError, RespfitError
 
-__all__ = ["FAIR_FITNESS", "PAIRINGS", "ClusterSpec", "OptimizerSpec", "PatientSpec", "StudySpec", "load_study"]
+__all__ = ["PAIRINGS", "ClusterSpec", "MethodSpec", "PatientSpec", "StudySpec", "load_study"]
 
 PAIRINGS = ("same-seed", "first-seed")
-#: An optimiser's fitness in a fair comparison: the reference run's evolved weights,
-#: the plain fitness, or its own (adaptive or multi-objective optimisers).
-FAIR_FITNESS = ("evolved", "plain", "own")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 _TOP = ("name", "description", "states", "seeds", "budget", "stopping", "fairness", "model", "patients",
@@ -111,7 +107,7 @@ class PatientSpec:
 
 
 @dataclass(frozen=True)
-class OptimizerSpec:
+class MethodSpec:
     """One method of the study: a registered optimiser (``name``) with the settings
     given (stopping settings merged in), its budget and its fairness terms. ``label``
     names the method in run ids, runs.csv and the report (the name unless the study
@@ -120,7 +116,7 @@ class OptimizerSpec:
     name: str
     settings: dict
     budget: int
-    fair_fitness: str          # "evolved": runs with the reference run's final weights (FAIR_FITNESS)
+    fair_fitness: str          # "evolved": runs with the reference run's final weights (respfit.fairness.FITNESS_TERMS)
     equal_evaluations: bool    # runs with the reference run's evaluation count as budget
     deterministic: bool        # runs once per problem, not once per seed
     adaptive_fitness: bool
@@ -161,7 +157,7 @@ class StudySpec:
     seeds: tuple[int, ...]
     budget: int
     patients: tuple[PatientSpec, ...]
-    optimizers: tuple[OptimizerSpec, ...]
+    optimizers: tuple[MethodSpec, ...]
     reference: str | None      # the label of the method whose runs give the fairness terms
     pairing: str
     model: dict
@@ -172,7 +168,7 @@ class StudySpec:
         """The methods that run once per problem (their optimiser is deterministic)."""
         return [o.label for o in self.optimizers if o.deterministic]
 
-    def optimizer(self, label: str) -> OptimizerSpec:
+    def optimizer(self, label: str) -> MethodSpec:
         """The declared method with this label."""
         return next(o for o in self.optimizers if o.label == label)
 
@@ -187,25 +183,28 @@ class StudySpec:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
-class _Where:
-    """Builds ``file: key.path: message`` errors."""
+class _StudyFile:
+    """A study file's errors: ``file: key.path: message``."""
 
     def __init__(self, path: Path):
         self.file = path.name
+
+    def name(self, key: str) -> str:
+        """``file: key`` (the name a check of :mod:`respfit._validation` reports)."""
+        return f"{self.file}: {key}" if key else self.file
 
     def error(self, key: str, message: str) -> InputError:
         return InputError(f"{self.file}: {key}: {message}" if key else f"{self.file}: {message}")
 
     def unknown(self, key: str, table: dict, valid: tuple[str, ...]) -> None:
+        """An error at the first key of ``table`` (at ``key``) that is not in ``valid``."""
         for k in table:
             if k not in valid:
-                close = difflib.get_close_matches(k, valid, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
                 where = f"{key}.{k}" if key else k
-                raise self.error(where, f"unknown key{hint}; valid keys are: {', '.join(valid)}")
+                raise self.error(where, f"unknown key{did_you_mean(k, valid)}; valid keys are: {', '.join(valid)}")
 
 
-def _table(w: _Where, key: str, value, *, optional: bool = True) -> dict:
+def _table(w: _StudyFile, key: str, value, *, optional: bool = True) -> dict:
     if value is None and optional:
         return {}
     if not isinstance(value, dict):
@@ -218,13 +217,11 @@ def _kind(value) -> str:
             dict: "a table"}.get(type(value), type(value).__name__)
 
 
-def _whole(w: _Where, key: str, value, *, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
-        raise w.error(key, f"expected a whole number >= {low}, got {value!r}")
-    return int(value)
+def _whole(w: _StudyFile, key: str, value, *, low: int) -> int:
+    return whole_number(w.name(key), value, low=low)
 
 
-def _string(w: _Where, key: str, value, choices=None) -> str:
+def _string(w: _StudyFile, key: str, value, choices=None) -> str:
     if not isinstance(value, str) or not value.strip():
         raise w.error(key, f"expected a non-empty string, got {_kind(value)} {value!r}")
     if choices is not None and value not in choices:
@@ -232,7 +229,7 @@ def _string(w: _Where, key: str, value, choices=None) -> str:
     return value
 
 
-def _states(w: _Where, key: str, value) -> tuple[str, ...] | None:
+def _states(w: _StudyFile, key: str, value) -> tuple[str, ...] | None:
     if value == "all":
         return None
     if isinstance(value, list) and value and all(isinstance(s, str) and s for s in value):
@@ -242,7 +239,7 @@ def _states(w: _Where, key: str, value) -> tuple[str, ...] | None:
     raise w.error(key, f'expected "all" or a non-empty list of state names, got {value!r}')
 
 
-def _path(w: _Where, key: str, value, base: Path) -> Path:
+def _path(w: _StudyFile, key: str, value, base: Path) -> Path:
     text = _string(w, key, value)
     p = Path(os.path.expanduser(text))
     p = p if p.is_absolute() else base / p
@@ -251,7 +248,7 @@ def _path(w: _Where, key: str, value, base: Path) -> Path:
     return p.resolve()
 
 
-def _seeds(w: _Where, value) -> tuple[int, ...]:
+def _seeds(w: _StudyFile, value) -> tuple[int, ...]:
     if isinstance(value, list):
         if not value:
             raise w.error("seeds", "the list is empty; give seeds as a count (e.g. 15) or a list of seeds")
@@ -259,12 +256,12 @@ def _seeds(w: _Where, value) -> tuple[int, ...]:
         if len(set(out)) != len(out):
             raise w.error("seeds", f"a seed is given twice: {list(out)}")
         return out
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+    if not is_whole_number(value) or value < 1:
         raise w.error("seeds", f"expected a count >= 1 (seeds 0..count-1) or a list of seeds, got {value!r}")
     return tuple(range(int(value)))
 
 
-def _patient(w: _Where, i: int, raw, base: Path, states_default) -> PatientSpec:
+def _patient(w: _StudyFile, i: int, raw, base: Path, states_default) -> PatientSpec:
     key = f"patients[{i}]"
     raw = _table(w, key, raw, optional=False)
     w.unknown(key, raw, _PATIENT)
@@ -356,7 +353,7 @@ def _patient(w: _Where, i: int, raw, base: Path, states_default) -> PatientSpec:
                        reference=reference, states=states, prepare=dict(prep))
 
 
-def _optimizer(w: _Where, i: int, raw, budget: int, stopping: dict, fairness: bool) -> tuple[OptimizerSpec, set]:
+def _optimizer(w: _StudyFile, i: int, raw, budget: int, stopping: dict, fairness: bool) -> tuple[MethodSpec, set]:
     from ..optimizers import get_optimizer_class
     from ..optimizers.base import Setting
 
@@ -376,9 +373,8 @@ def _optimizer(w: _Where, i: int, raw, budget: int, stopping: dict, fairness: bo
     settings: dict[str, Any] = {}
     for k, v in given.items():
         if k not in table:
-            close = difflib.get_close_matches(k, list(table), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise w.error(f"{key}.settings.{k}", f"{name} has no setting {k!r}{hint}; its settings are: {valid}")
+            raise w.error(f"{key}.settings.{k}", f"{name} has no setting {k!r}{did_you_mean(k, table)}; "
+                                                 f"its settings are: {valid}")
         try:
             settings[k] = table[k].check(v, owner=name)
         except RespfitError as exc:
@@ -406,7 +402,7 @@ def _optimizer(w: _Where, i: int, raw, budget: int, stopping: dict, fairness: bo
     fair, equal = declared_terms(cls)  # the class's declarations, as respfit.fairness.fair_terms reads them
     if not fairness and fair != "own":
         fair, equal = "plain", False
-    spec = OptimizerSpec(name=name, label=label, settings=settings, budget=own_budget, fair_fitness=fair,
+    spec = MethodSpec(name=name, label=label, settings=settings, budget=own_budget, fair_fitness=fair,
                          equal_evaluations=equal, deterministic=bool(instance.is_deterministic()),
                          adaptive_fitness=bool(cls.adaptive_fitness))
     return spec, used
@@ -415,7 +411,7 @@ def _optimizer(w: _Where, i: int, raw, budget: int, stopping: dict, fairness: bo
 def load_study(path: str | os.PathLike) -> StudySpec:
     """Read and check a study file; :class:`InputError` naming the file and key."""
     path = Path(path)
-    w = _Where(path)
+    w = _StudyFile(path)
     text = read_user_text(path, what="study file", hint="give a study file (TOML), e.g. pipelines/quick.toml")
     try:
         raw = tomllib.loads(text)
@@ -453,9 +449,7 @@ def load_study(path: str | os.PathLike) -> StudySpec:
             raise w.error(f"patients[{i}].name", f"{n!r} is used by patients[{names.index(n)}] too; give each patient its own name")
     fairness = _table(w, "fairness", raw.get("fairness"))
     w.unknown("fairness", fairness, _FAIRNESS)
-    enabled = fairness.get("enabled", True)
-    if not isinstance(enabled, bool):
-        raise w.error("fairness.enabled", f"expected true or false, got {enabled!r}")
+    enabled = boolean(w.name("fairness.enabled"), fairness.get("enabled", True))
     optimizers, used = [], set()
     for i, o in enumerate(raw["optimizers"]):
         spec, u = _optimizer(w, i, o, budget, stopping, enabled)
