@@ -29,7 +29,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Callable, Sequence
 
-from ._checks import whole_number
+from ._validation import whole_number
 from ._io import atomic_write_json, check_output
 from ._version import __version__
 from .checkpoints import CheckpointStore, checkpoint_dir, read_header
@@ -248,7 +248,7 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
                       "capabilities": _capabilities(opt_cls)},
         "budget": int(budget), "seed": int(seed), "runs_per_state": int(runs), "workers": n_workers, "runs": [],
     }
-    from ._numba import warm_up
+    from .warmup import warm_up
 
     warm_up(patient.path, states[0], model_settings=model_settings,
             problem_options={"field_of_view": field_of_view, "violation_penalty": violation_penalty},
