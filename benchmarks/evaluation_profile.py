@@ -19,8 +19,9 @@ search). Parts:
   candidate the optimiser's ask and tell (pycma's CMA-ES at its default population
   ``--batch``, through staged-cma) and the driver's record.
 
-Printed as a table in ms and as shares of one evaluation; the ratios are within this
-process, so other load on the machine scales them together. Peak memory beside.
+Printed as a table in ms and as shares of one evaluation; the times are this
+process's CPU time (median), not wall time, so other load on the machine does not
+enter them (it does enter the wall time of a fit). Peak memory beside.
 """
 
 from __future__ import annotations
@@ -35,12 +36,14 @@ from _memory import PeakMemory
 
 
 def _median_ms(fn, repeats: int) -> float:
+    """Median CPU time of this process per call (ms): on shared cores the wall time of a
+    call measures the load as much as the call."""
     fn()
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return 1e3 * float(np.median(times))
 
 
@@ -60,7 +63,7 @@ def parts(problem, x, repeats: int) -> dict[str, float]:
     res_d = cm.solve_unchecked(g, weight, target, *lim_d, opts)
     out["diaphragm embed"] = _median_ms(lambda: m._embed("diaphragm", res_d.positions), repeats)
     dia_surface = m._embed("diaphragm", res_d.positions)
-    disp = dia_surface - m._dia_rest_surface
+    disp = dia_surface - m._driven_rest_surface
     gl = m.graphs["liver"]
     attached = w_a > 0
     out["liver attachment"] = _median_ms(
@@ -83,18 +86,26 @@ def parts(problem, x, repeats: int) -> dict[str, float]:
 
 
 def optimiser_overhead(problem, batch: int, repeats: int) -> dict[str, float]:
-    """ms per candidate of staged-cma's ask and tell (pycma) and of the driver's
-    generation record, on a cheap stand-in objective of the problem's shape."""
+    """ms of CPU per candidate of staged-cma's ask and tell (pycma) and the driver's
+    generation record, on a cheap stand-in objective of the problem's shape (its own
+    time subtracted)."""
     from respfit.optimizers import FunctionObjective, WeightedSum, get_optimizer, run
 
-    obj = FunctionObjective(lambda X: np.stack([((X - 1) ** 2).sum(axis=1), (X ** 2).sum(axis=1)], axis=1),
-                            problem.bounds, vectorized=True, n_objectives=2, scalarization=WeightedSum([0.33, 0.67]))
-    generations = max(20, repeats // 5)
-    t0 = time.perf_counter()
-    res = run(get_optimizer("staged-cma", ramps="none", population_size=batch, restarts=99), obj,
-              budget=batch * generations, seed=0)
-    total = time.perf_counter() - t0
-    per = 1e3 * (total - res.timing["objective"]) / res.evaluations
+    spent = [0.0]
+
+    def cheap(X):
+        t0 = time.process_time()
+        F = np.stack([((X - 1) ** 2).sum(axis=1), (X ** 2).sum(axis=1)], axis=1)
+        spent[0] += time.process_time() - t0
+        return F
+
+    obj = FunctionObjective(cheap, problem.bounds, vectorized=True, n_objectives=2,
+                            scalarization=WeightedSum([0.33, 0.67]))
+    generations = max(50, repeats)
+    t0 = time.process_time()
+    res = run(get_optimizer("staged-cma", ramps="none", population_size=batch, restarts=0,
+                            stall_generations=10**6), obj, budget=batch * generations, seed=0)
+    per = 1e3 * (time.process_time() - t0 - spent[0]) / res.evaluations
     return {"optimiser + driver (per candidate)": per}
 
 

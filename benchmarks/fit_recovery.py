@@ -27,7 +27,8 @@ outside the budget), so the evaluations and wall time at the first success are e
 final errors of a successful run are then those at success).
 
 Printed per method over all (problem, seed) pairs: the success rate, the median and
-90th percentile of evaluations and wall seconds to success (a run that never
+90th percentile of evaluations and CPU seconds to success (the run's process; wall
+seconds are recorded too, but on shared cores they measure the load) (a run that never
 succeeds counts as infinite, so a percentile above the success rate is "never"),
 fitted minus truth E_RMS per organ (median and 90th percentile over runs), the spread
 over seeds (the standard deviation over seeds of the final summed E_RMS, median over
@@ -124,15 +125,15 @@ class Tracker:
 
     def __init__(self, hard, floor, margin, stop_at_success):
         self.hard, self.floor, self.margin, self.stop = hard, np.asarray(floor), margin, stop_at_success
-        self.t0 = time.perf_counter()
+        self.t0, self.c0 = time.perf_counter(), time.process_time()
         self.last_x = None
         self.errors = None
-        self.success = None  # (evaluations, seconds)
+        self.success = None  # (evaluations, wall seconds, CPU seconds)
         self.extra = 0
 
     def observe(self, x, errors, evaluations) -> bool:
         if self.success is None and np.all(errors <= self.floor + self.margin):
-            self.success = (int(evaluations), time.perf_counter() - self.t0)
+            self.success = (int(evaluations), time.perf_counter() - self.t0, time.process_time() - self.c0)
             return self.stop
         return False
 
@@ -263,10 +264,10 @@ def run_task(task: dict) -> dict:
     floor = hard.errors(x_true)
     tracker = Tracker(hard, floor, task["margin"], task["stop_at_success"])
     build = time.perf_counter() - t0
-    tracker.t0 = time.perf_counter()
+    tracker.t0, tracker.c0 = time.perf_counter(), time.process_time()
     runner = EXTRA.get(name, _run_registered)
     x, evaluations, stop, stages = runner(task, problem, tracker)
-    wall = time.perf_counter() - tracker.t0
+    wall, cpu = time.perf_counter() - tracker.t0, time.process_time() - tracker.c0
     final = hard.errors(np.asarray(x))
     tracker.observe(np.asarray(x), final, evaluations)
     return {**{k: task[k] for k in ("key", "label", "optimizer", "settings", "patient", "state", "seed", "budget")},
@@ -274,7 +275,9 @@ def run_task(task: dict) -> dict:
             "success": bool(np.all(final <= floor + task["margin"])),
             "evaluations_to_success": None if tracker.success is None else tracker.success[0],
             "seconds_to_success": None if tracker.success is None else round(tracker.success[1], 2),
-            "evaluations": int(evaluations), "wall_s": round(wall, 2), "setup_s": round(build, 2),
+            "cpu_s_to_success": None if tracker.success is None else round(tracker.success[2], 2),
+            "evaluations": int(evaluations), "wall_s": round(wall, 2), "cpu_s": round(cpu, 2),
+            "setup_s": round(build, 2),
             "stop_reason": stop, "x": [float(v) for v in x], "x_true": task["x_true"], "names": list(NAMES),
             "tracker_evaluations": tracker.extra, "stages": stages}
 
@@ -317,7 +320,7 @@ def normal_angle(x, x_true) -> float:
 def table(records: list[dict], labels: list[str]) -> str:
     from respfit.model.parameters import DEFAULT_SPACE, INDEX, NAMES
 
-    lines = ["| method | runs | success | evals to success, median / p90 | s to success, median / p90 | "
+    lines = ["| method | runs | success | evals to success, median / p90 | CPU s to success, median / p90 | "
              "fitted - truth diaphragm mm, median / p90 | liver | spread over seeds mm | evaluations used |",
              "|---|---|---|---|---|---|---|---|---|"]
     recovered = {}
@@ -326,7 +329,7 @@ def table(records: list[dict], labels: list[str]) -> str:
         if not rs:
             continue
         ev = [r["evaluations_to_success"] for r in rs]
-        sec = [r["seconds_to_success"] for r in rs]
+        sec = [r.get("cpu_s_to_success", r["seconds_to_success"]) for r in rs]
         ed = [r["excess_mm"][0] for r in rs]
         el = [r["excess_mm"][1] for r in rs]
         by_problem = {}

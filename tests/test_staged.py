@@ -92,6 +92,18 @@ def test_restarts_grow_the_population_and_keep_the_best_of_all_plans():
     assert res.fitness == min(r.best_fitness for r in res.history)
 
 
+def test_several_starts_search_side_by_side_and_the_best_goes_on():
+    log = []
+    res = run(get_optimizer("staged-cma", ramps="4", starts=3, population_size=6, stall_generations=4, restarts=0),
+              ModelObjective(log=log), budget=6000, seed=6)
+    first = [r for r in res.history if r.info["stage"] == 1]
+    assert first[0].batch == 3 * 6 and first[0].info["searches"] == 3
+    assert [r.info["searches"] for r in first] == sorted([r.info["searches"] for r in first], reverse=True)
+    assert "searches ended; the best goes on" in first[-1].info["stage_end"]
+    later = [r for r in res.history if r.info["stage"] == 2]
+    assert later and later[0].batch == 6 + 1 and all(r.info["searches"] == 1 for r in later)
+
+
 def test_polish_runs_a_small_step_cma_from_the_best_on_the_own_model():
     res = run(get_optimizer("staged-cma", ramps="4", polish_sigma=0.01, stall_generations=4, restarts=0),
               ModelObjective(), budget=5000, seed=4)

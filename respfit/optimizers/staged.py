@@ -14,10 +14,19 @@ as the search closes in, and ends on the problem's own model:
 4. then, while budget remains and ``restarts`` allow, the whole plan again from a new
    random point with the population multiplied by ``incpopsize`` (IPOP).
 
+A plan's first stage may run ``starts`` independent searches from random points, side
+by side in each batch; when all have ended, the one with the best fitness goes on
+(the others are dropped).
+
 Every stage is pycma's CMA-ES (:class:`respfit.optimizers.cmaes.CMARun`). A stage
-ends when pycma's own termination criteria fire, when its best fitness has improved
-by less than ``stall_tol`` in ``stall_generations`` generations, or (smooth stages)
-when it has used ``stage_budget`` of the run's budget. The next stage goes on with
+ends when pycma's own termination criteria fire, or when for ``stall_generations``
+generations neither its best fitness nor the median fitness of its generations has
+improved by more than ``stall_tol`` (the median keeps a search whose distribution is
+still moving from counting as stalled on the plateaus of the hard sets); a smooth
+stage also ends once its step size has shrunk by ``stage_shrink`` since it began
+(the ramp narrows as the search closes in: with ``sigma0 = 0.25`` and a shrink of 4,
+the stages of ramps 8 and 2 mm end at steps of about 7.5 and 1.9 mm of the plane
+offset's 120 mm range) or has used ``stage_budget`` of the run's budget. The next stage goes on with
 the same distribution (``carry="state"``: mean, step size and covariance) or starts a
 new one from the best point with step ``carry_sigma`` (``carry="restart"``). The
 previous stage's best point is evaluated again in the first batch of each stage (one
@@ -132,6 +141,36 @@ class _Cube:
         return np.atleast_2d(U)
 
 
+class _Search:
+    """One CMA-ES of a stage, and what the stage's end rules read from it: its best
+    fitness and point, the stall count (generations in which neither the best nor the
+    generation's median fitness improved by more than the tolerance), its step size
+    when the stage began, its evaluations, and why it ended (None: it goes on)."""
+
+    def __init__(self, cma: CMARun):
+        self.cma = cma
+        self.best, self.best_z = math.inf, None
+        self.best_ref = self.median_ref = math.inf
+        self.stall = 0
+        self.sigma_start = cma.sigma
+        self.evals = 0
+        self.ended: str | None = None
+
+    def tell(self, Z: np.ndarray, fitness: np.ndarray, stall_tol: float) -> None:
+        self.cma.tell(fitness)
+        self.evals += len(fitness)
+        i = int(np.argmin(fitness))
+        if fitness[i] < self.best:
+            self.best, self.best_z = float(fitness[i]), Z[i].copy()
+        median = float(np.median(fitness))
+        better = False
+        if self.best < self.best_ref - stall_tol:
+            self.best_ref, better = self.best, True
+        if median < self.median_ref - stall_tol:
+            self.median_ref, better = median, True
+        self.stall = 0 if better else self.stall + 1
+
+
 class StagedCMA(Optimizer):
     """CMA-ES in stages: smooth membership with narrowing ramps, then the problem's
     own model, optionally a polish, with IPOP restarts of the whole plan (module
@@ -155,9 +194,12 @@ class StagedCMA(Optimizer):
                 "smooth stages' ramp widths (mm), widest first, before the problem's own model; none: no smooth stage"),
         Setting("stage_budget", float, 0.25,
                 "at most this share of the run's budget per smooth stage", low=0.0, high=1.0, low_open=True),
+        Setting("stage_shrink", float, 4.0,
+                "a smooth stage ends once pycma's step size has shrunk by this factor since the stage began",
+                low=1.0, low_open=True),
         Setting("stall_generations", int, 20,
-                "a stage ends when its best fitness improved by less than stall_tol in this many generations",
-                low=1),
+                "a stage ends when neither its best nor its generations' median fitness improved by more than "
+                "stall_tol in this many generations", low=1),
         Setting("stall_tol", float, 0.005, "improvement that counts against stalling (fitness units: mm of E_RMS)",
                 low=0.0),
         Setting("carry", str, "state",
@@ -169,6 +211,9 @@ class StagedCMA(Optimizer):
         Setting("polish_sigma", float, None,
                 "after the own stage, a CMA-ES of this step from the best point on the own model; none: no polish",
                 low=0.0, high=1.0, low_open=True, optional=True),
+        Setting("starts", int, 1,
+                "independent CMA-ES searches from random points in each plan's first stage; the best goes on",
+                low=1),
         Setting("restarts", int, 9, "restarts of the whole plan (IPOP) once it has ended; 0: stop then", low=0),
         Setting("incpopsize", float, 2.0, "factor on the population per restart", low=1.0),
         Setting("parametrization", str, "cube",
@@ -194,22 +239,19 @@ class StagedCMA(Optimizer):
         parse_ramps(values["ramps"])
 
     def _begin_plan(self) -> None:
-        popsize = int(round(self._popsize0 * self.settings["incpopsize"] ** self._restart))
-        mean = self.rng.random(self._chart.dim)
+        s = self.settings
+        popsize = int(round(self._popsize0 * s["incpopsize"] ** self._restart))
         self._plan = [("smooth", r) for r in self._ramps] + [("own", None)]
-        if self.settings["polish_sigma"] is not None:
+        if s["polish_sigma"] is not None:
             self._plan.append(("polish", None))
         self._index = 0
-        self._cma = CMARun(mean, self.settings["sigma0"], popsize=popsize, rng=self.rng)
-        self._begin_stage(carry=None)
+        searches = [CMARun(self.rng.random(self._chart.dim), s["sigma0"], popsize=popsize, rng=self.rng)
+                    for _ in range(s["starts"])]
+        self._begin_stage(searches, carry=None)
 
-    def _begin_stage(self, carry) -> None:
+    def _begin_stage(self, searches, carry) -> None:
         self._stage_count += 1
-        self._stage_evals = 0
-        self._stage_best = math.inf
-        self._stage_best_z = None
-        self._stall_ref = math.inf
-        self._stall_count = 0
+        self._searches = [_Search(c) for c in searches]
         self._carry_z = carry
         self._fresh = True  # the best tracker is reset at this stage's first ask
 
@@ -230,13 +272,19 @@ class StagedCMA(Optimizer):
             self._fresh = False
             if self._own is None:  # scores of another model are not comparable: start the tracker afresh
                 self._best_u, self._best_F, self._best_fit = None, None, math.inf
-        Z = self._cma.ask()
-        self._extra = 0
-        if self._carry_z is not None:
-            Z = np.vstack([self._carry_z[None, :], Z])
-            self._extra = 1
-        U = self._chart.to_u(Z)
+        blocks = [] if self._carry_z is None else [self._carry_z[None, :]]
+        self._extra = len(blocks)
+        self._rows = []
+        start = self._extra
+        for search in self._searches:
+            if search.ended is None:
+                Z = search.cma.ask()
+                blocks.append(Z)
+                self._rows.append((search, start, start + len(Z)))
+                start += len(Z)
+        Z = np.vstack(blocks)
         self._asked_z = Z
+        U = self._chart.to_u(Z)
         return U if max_n is None else U[:max_n]
 
     def _tell(self, U, F, fitness):
@@ -244,44 +292,47 @@ class StagedCMA(Optimizer):
         self._told_stage = {"stage": int(self._stage_count), "stage_kind": kind, "ramp_mm": ramp,
                             "restart": int(self._restart)}
         n = U.shape[0]
-        Z = self._asked_z[:n]
-        self._stage_evals += n
         i = int(np.argmin(fitness))
-        if fitness[i] < self._stage_best:
-            self._stage_best, self._stage_best_z = float(fitness[i]), Z[i].copy()
         if self._kind != "smooth" and (self._own is None or fitness[i] < self._own[2]):
             self._own = (U[i].copy(), F[i].copy(), float(fitness[i]))
         self._last_end = None
-        if n == self._extra + self._cma.popsize:  # a generation cut short by the budget is not told: the run ends
-            self._cma.tell(fitness[self._extra:])
-            self._told_stage.update(sigma=self._cma.sigma, popsize=int(self._cma.popsize),
-                                    axis_ratio=self._cma.axis_ratio)
+        if n == self._asked_z.shape[0]:  # a generation cut short by the budget is not told: the run ends
             self._carry_z = None
-            why = self._stage_end()
-            if why is not None:
-                self._next_stage(why)
+            for search, a, b in self._rows:
+                search.tell(self._asked_z[a:b], fitness[a:b], self.settings["stall_tol"])
+                search.ended = self._search_end(search)
+            lead = self._leader()
+            self._told_stage.update(sigma=lead.cma.sigma, popsize=int(lead.cma.popsize),
+                                    axis_ratio=lead.cma.axis_ratio,
+                                    searches=len(self._rows))
+            if all(s.ended is not None for s in self._searches):
+                self._next_stage(lead.ended if len(self._searches) == 1 else
+                                 f"all {len(self._searches)} searches ended; the best goes on ({lead.ended})")
         if self._own is not None:  # the reported best is the best on the problem's own model
             self._best_u, self._best_F, self._best_fit = self._own[0].copy(), self._own[1].copy(), self._own[2]
 
-    def _stage_end(self) -> str | None:
+    def _leader(self) -> "_Search":
+        return min(self._searches, key=lambda s: s.best)
+
+    def _search_end(self, search: "_Search") -> str | None:
         s = self.settings
-        if self._stage_best < self._stall_ref - s["stall_tol"]:
-            self._stall_ref, self._stall_count = self._stage_best, 0
-        else:
-            self._stall_count += 1
-        stop = self._cma.stop()
+        stop = search.cma.stop()
         if stop:
             return "pycma: " + ", ".join(f"{k}={v}" for k, v in stop.items())
-        if self._stall_count >= s["stall_generations"]:
-            return f"stalled: best improved by less than {s['stall_tol']:g} in {s['stall_generations']} generations"
-        if self._kind == "smooth" and self.budget is not None and self._stage_evals >= s["stage_budget"] * self.budget:
-            return f"stage budget: {self._stage_evals} evaluations"
+        if search.stall >= s["stall_generations"]:
+            return (f"stalled: best and median improved by less than {s['stall_tol']:g} in "
+                    f"{s['stall_generations']} generations")
+        if self._kind == "smooth" and search.cma.sigma <= search.sigma_start / s["stage_shrink"]:
+            return f"step shrunk by {s['stage_shrink']:g} (to {search.cma.sigma:.3g})"
+        if self._kind == "smooth" and self.budget is not None and search.evals >= s["stage_budget"] * self.budget:
+            return f"stage budget: {search.evals} evaluations"
         return None
 
     def _next_stage(self, why: str) -> None:
         s = self.settings
         self._last_end = why
-        best_z = self._stage_best_z
+        lead = self._leader()
+        best_z = lead.best_z
         self._index += 1
         if self._index >= len(self._plan):
             if self._restart >= s["restarts"]:
@@ -291,24 +342,25 @@ class StagedCMA(Optimizer):
             self._restart += 1
             self._begin_plan()
             return
+        popsize = lead.cma.popsize
         if self._kind == "polish":
             own_z = self._chart.to_z(self._own[0][None, :])[0]
-            self._cma = CMARun(own_z, s["polish_sigma"], popsize=self._cma.popsize, rng=self.rng)
-            self._begin_stage(carry=own_z)
-            return
-        if s["carry"] == "restart":
-            self._cma = CMARun(best_z, s["carry_sigma"], popsize=self._cma.popsize, rng=self.rng)
-        self._begin_stage(carry=best_z)
+            self._begin_stage([CMARun(own_z, s["polish_sigma"], popsize=popsize, rng=self.rng)], carry=own_z)
+        elif s["carry"] == "restart":
+            self._begin_stage([CMARun(best_z, s["carry_sigma"], popsize=popsize, rng=self.rng)], carry=best_z)
+        else:
+            self._begin_stage([lead.cma], carry=best_z)
 
     # -- statistics -------------------------------------------------------------
 
     def info(self) -> dict:
         """The stage the last batch ran in (index over all plans, kind, ramp, restart),
         why that stage ended with this batch (None: it goes on), and its CMA-ES's step
-        size, population and axis ratio."""
+        size, population and axis ratio (of the search with the best fitness, when a
+        plan's first stage runs several), and how many searches the batch held."""
         told = getattr(self, "_told_stage", None) or {}
         return {"stage": None, "stage_kind": None, "ramp_mm": None, "restart": None, "sigma": None, "popsize": None,
-                "axis_ratio": None, **told, "stage_end": self._last_end}
+                "axis_ratio": None, "searches": None, **told, "stage_end": self._last_end}
 
 
 def stage_summary(history) -> list[dict]:
