@@ -12,20 +12,7 @@ from respfit.model import chainmail as cm
 from respfit.model.chainmail import SPREAD_MOMENTUM, SPREAD_OMEGA, LinkGraph
 
 
-def _correction_np(d, u, lo, hi, rad):
-    """Vectorised ``respfit.model.chainmail._correction``: corrections (m, 3) and squared lengths (m,)."""
-    a = np.einsum("ij,ij->i", d, u)
-    perp = d - a[:, None] * u
-    p2 = np.einsum("ij,ij->i", perp, perp)
-    da = np.clip(a, lo, hi) - a
-    over = p2 > rad * rad
-    f = np.zeros_like(p2)
-    p = np.sqrt(p2[over])
-    f[over] = rad[over] / p - 1.0
-    v2 = da * da
-    v2[over] += (p - rad[over]) ** 2
-    c = da[:, None] * u + f[:, None] * perp
-    return c, v2
+_correction_np = cm.link_corrections
 
 
 def _bfs_order_np(graph: LinkGraph, hard: np.ndarray) -> np.ndarray:

@@ -33,7 +33,8 @@ from pathlib import Path
 
 from respfit.cli._common import parse_settings
 from respfit.errors import RespfitError
-from respfit.fit import fit
+from respfit.fit import FitPlan, fit
+from respfit.optimizers import get_optimizer
 from respfit.optimizers import get_optimizer_class
 from respfit.phantom import make_phantom
 from respfit.prepare import prepare
@@ -90,8 +91,9 @@ def main(argv=None) -> None:
                 out = args.work / f"scale{args.scale:g}" / case / f"{name}-s{seed}.json"
                 if not out.is_file():
                     t = time.perf_counter()
-                    fit(bundle, optimizer=name, budget=args.budget, seed=seed, workers=args.workers, output=out,
-                        settings=parse_settings(name, settings.get(name, [])), force=True)
+                    fit(bundle, output=out,
+                        optimizer=get_optimizer(name, **parse_settings(name, settings.get(name, []))),
+                        plan=FitPlan(budget=args.budget, seed=seed), if_exists="replace", workers=args.workers)
                     print(f"{case} {name} seed {seed}: {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
                 runs.append(load_result(out)["runs"][0])
             table.append((case, name, runs))

@@ -21,7 +21,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _memory import PeakMemory  # noqa: E402
 
-from respfit.fit import fit  # noqa: E402
+from respfit.fit import FitPlan, fit
+from respfit.optimizers import get_optimizer  # noqa: E402
 from respfit.phantom import make_phantom  # noqa: E402
 from respfit.prepare import prepare  # noqa: E402
 
@@ -43,8 +44,9 @@ def main(argv=None):
         for w in args.workers:
             t = time.perf_counter()
             with PeakMemory() as peak:
-                res = fit(patient.path, optimizer="adaptive-ea", budget=args.budget, seed=0, workers=w,
-                          settings={"population_size": args.population}, output=tmp / f"fit-{w}.json")
+                res = fit(patient.path, output=tmp / f"fit-{w}.json",
+                          optimizer=get_optimizer("adaptive-ea", population_size=args.population),
+                          plan=FitPlan(budget=args.budget, seed=0), workers=w)
             wall = time.perf_counter() - t
             run = res["runs"][0]
             if first is None:

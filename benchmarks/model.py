@@ -301,13 +301,13 @@ def main() -> int:
     else:
         from respfit.optimizers import get_optimizer, run
         from respfit.optimizers.fitness import plain_fitness
-        from respfit.problem import RespirationProblem
+        from respfit.problem import ProblemOptions, RespirationProblem
 
         plain = plain_fitness()  # the fitness the fits below minimise (basic-ga's)
 
         optima, problems = {}, {}
         for membership in ("hard", "smooth"):
-            problem = RespirationProblem(patient, "exhale", model_settings={"membership": membership})
+            problem = RespirationProblem(patient, "exhale", options=ProblemOptions(model_settings={"membership": membership}))
             t = time.perf_counter()
             optima[membership] = run(get_optimizer("basic-ga", population_size=100), problem, budget=budget, seed=0).x
             problems[membership] = problem

@@ -19,7 +19,8 @@ import statistics
 import tempfile
 from pathlib import Path
 
-from respfit.fit import fit
+from respfit.fit import FitPlan, fit
+from respfit.problem import ProblemOptions
 from respfit.phantom import make_phantom
 from respfit.prepare import prepare
 from respfit.results import load_result
@@ -52,8 +53,8 @@ def main(argv=None) -> None:
         for seed in range(args.seeds):
             out = folder / f"{args.optimizer}-penalty-{penalty:g}-s{seed}.json"
             if not out.is_file():
-                fit(bundle, optimizer=args.optimizer, budget=args.budget, seed=seed, workers=args.workers,
-                    violation_penalty=penalty, output=out, force=True)
+                fit(bundle, output=out, optimizer=args.optimizer, plan=FitPlan(budget=args.budget, seed=seed),
+                    problem=ProblemOptions(violation_penalty=penalty), if_exists="replace", workers=args.workers)
             runs.append(load_result(out)["runs"][0])
         rows.append((penalty, runs))
     print(f"\nphantom {args.case} at scale {args.scale:g}, {args.optimizer}, budget {args.budget}, {args.seeds} seeds")

@@ -35,7 +35,8 @@ import numpy as np
 from _work import work_dir
 
 from respfit.cli._common import parse_settings
-from respfit.fit import fit
+from respfit.fit import FitPlan, fit
+from respfit.optimizers import get_optimizer
 from respfit.model.parameters import DEFAULT_SPACE, NAMES, PARAMETERS, near_bounds
 from respfit.patient import load_patient
 from respfit.phantom import make_phantom
@@ -109,8 +110,9 @@ def main(argv=None):
             return
         print(f"{args.optimizer} {settings}, budget {args.budget}, seeds 0..{args.seeds - 1}, workers {args.workers}",
               flush=True)
-        res = fit(bundle.path, optimizer=args.optimizer, states=["exhale"], runs=args.seeds, seed=0,
-                  budget=args.budget, workers=args.workers, settings=settings, output=root / "fit.json", force=True)
+        res = fit(bundle.path, output=root / "fit.json", optimizer=get_optimizer(args.optimizer, **settings),
+                  plan=FitPlan(budget=args.budget, seed=0, runs=args.seeds, states=["exhale"]), if_exists="replace",
+                  workers=args.workers)
         problem = RespirationProblem(load_patient(bundle.path), "exhale")
         floor = problem.report(x_true)  # organ -> errors
         print(f"\nE_RMS of the true parameters (voxelisation floor): diaphragm {floor['diaphragm']['rms_mm']:.3f} mm, "

@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 from _work import work_dir
 
-from respfit.fit import fit
+from respfit.fit import FitPlan, fit
+from respfit.optimizers import get_optimizer
 from respfit.model.parameters import near_bounds
 from respfit.patient import MANIFEST
 from respfit.phantom import make_phantom
@@ -63,8 +64,9 @@ def fit_reading(bundle: Path, reading: str, args, out: Path) -> dict:
     settings = {"population_size": args.population}
     if optimizer == "adaptive-ea":
         settings["stress_reference"] = reading
-    return fit(bundle, optimizer=optimizer, states=["exhale"], runs=args.seeds, seed=0, budget=args.budget,
-               workers=args.workers, settings=settings, output=out, force=True)
+    return fit(bundle, output=out, optimizer=get_optimizer(optimizer, **settings),
+               plan=FitPlan(budget=args.budget, seed=0, runs=args.seeds, states=["exhale"]), if_exists="replace",
+               workers=args.workers)
 
 
 def sigma_medians(runs: list[dict]) -> dict[int, float]:

@@ -113,7 +113,8 @@ def quick_study(args, work: Path) -> tuple[list[dict], dict]:
 
 
 def full_sample(work: Path) -> dict:
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
+    from respfit.optimizers import get_optimizer
     from respfit.phantom import make_phantom
     from respfit.prepare import prepare
 
@@ -123,8 +124,8 @@ def full_sample(work: Path) -> dict:
     t_prep = time.perf_counter() - t
     t = time.perf_counter()
     cpu = time.process_time()
-    res = fit(patient.path, optimizer="adaptive-ea", states=["exhale"], runs=1, seed=0, budget=1_000_000,
-              settings={"population_size": 200}, workers=1, output=work / "fit-A.json", progress=lambda _l: None)
+    res = fit(patient.path, output=work / "fit-A.json", optimizer=get_optimizer("adaptive-ea", population_size=200),
+              plan=FitPlan(budget=1000000, seed=0, runs=1, states=["exhale"]), workers=1, progress=lambda _l: None)
     task_s, cpu_s = time.perf_counter() - t, time.process_time() - cpu
     run = res["runs"][0]
     print(f"\nfull-size phantom A: prepared in {t_prep:.0f} s (1 process); one adaptive-ea run (population 200, "

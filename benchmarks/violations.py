@@ -26,7 +26,7 @@ import numpy as np
 from respfit.model import chainmail as cm
 from respfit.model.violations import link_violations
 from respfit.patient import load_patient
-from respfit.problem import RespirationProblem
+from respfit.problem import ProblemOptions, RespirationProblem
 
 DOUBLED = {"spread_sweeps": 2 * cm.DEFAULT_SPREAD_SWEEPS, "sweeps": 2 * cm.DEFAULT_SWEEPS}
 
@@ -48,7 +48,7 @@ def main(argv=None):
             key = (res["bundle"], r["state"])
             if key not in problems:
                 problems[key] = (RespirationProblem(patient, r["state"]),
-                                 RespirationProblem(patient, r["state"], model_settings=DOUBLED))
+                                 RespirationProblem(patient, r["state"], options=ProblemOptions(model_settings=DOUBLED)))
             base, doubled = problems[key]
             x = np.array(r["best_vector"])
             sim = base.model.run(x)

@@ -35,11 +35,12 @@ def demo(out_dir: str | os.PathLike = "respfit-demo", *, force: bool = False, wo
     """Run the demo into ``out_dir``; return the summary text and the files written."""
     import shutil
 
-    from .warmup import warm_up
-    from .fit import fit
+    from .fit import FitPlan, fit
+    from .optimizers import get_optimizer
     from .phantom import make_phantom
     from .prepare import prepare
     from .show import show
+    from .warmup import warm_up
 
     out = check_output(out_dir, what="-o")
     for name, value in (("--budget", budget), ("--workers", workers)):
@@ -59,8 +60,9 @@ def demo(out_dir: str | os.PathLike = "respfit-demo", *, force: bool = False, wo
                 workers=workers)
         log.info("3/4 fit: adaptive-ea, %d evaluations, population %d", budget, DEMO["population_size"])
         warm_up(out / "bundle", "exhale", workers=workers)  # says so when this is the first run
-        fit(out / "bundle", optimizer="adaptive-ea", budget=budget, seed=DEMO["seed"], workers=workers,
-            settings={"population_size": DEMO["population_size"]}, output=out / "fit.json")
+        fit(out / "bundle", output=out / "fit.json",
+            optimizer=get_optimizer("adaptive-ea", population_size=DEMO["population_size"]),
+            plan=FitPlan(budget=budget, seed=DEMO["seed"]), workers=workers)
         log.info("4/4 show -> %s", out / "report")
         text, written = show(out / "fit.json", out / "report")
     except BaseException:

@@ -3,16 +3,19 @@
 :func:`fit` joins a bundle (:mod:`respfit.patient`), the fitting problem
 (:mod:`respfit.problem`: the respiration model and the metric), an evaluator
 (:mod:`respfit.parallel`) and an optimiser found by name (:mod:`respfit.optimizers`).
-Each run is seeded (run r of seed S uses seed S + r) and checkpointed after every
-generation (at most every :data:`CHECKPOINT_INTERVAL_S` seconds) in the folder that
-:mod:`respfit.checkpoints` keeps; ``resume=True`` skips the runs already finished and
-continues an interrupted one from its last checkpoint, ending with exactly the result
-an uninterrupted run gives. :func:`resume_fit` continues one from its checkpoints'
-options alone.
+It takes three values: the problem's options (:class:`respfit.problem.ProblemOptions`),
+the optimiser (a name or an instance with its settings) and the plan of runs
+(:class:`FitPlan`: states, runs, seed, budget, fairness reference). Each run is
+seeded (run r of seed S uses seed S + r) and checkpointed after every generation (at
+most every :data:`CHECKPOINT_INTERVAL_S` seconds) in the folder that
+:mod:`respfit.checkpoints` keeps; ``if_exists="resume"`` skips the runs already
+finished and continues an interrupted one from its last checkpoint, ending with
+exactly the result an uninterrupted run gives. :func:`resume_fit` continues one from
+its checkpoints' options alone.
 
 The scalarisation is chosen by what the optimiser declares
-(:func:`respfit.problem.scalarization_spec`); the comparison's fairness rules
-(docs/method.md section 7) come from :mod:`respfit.fairness` through
+(:meth:`respfit.problem.ProblemOptions.scalarization`); the comparison's fairness
+rules (docs/method.md section 7) come from :mod:`respfit.fairness` through the plan's
 ``fair_reference`` (an adaptive optimiser's result file). The result format is
 :mod:`respfit.results` (docs/result-format.md).
 """
@@ -21,24 +24,26 @@ from __future__ import annotations
 
 import functools
 import logging
-import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from importlib import metadata
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable
 
-from ._validation import whole_number
 from ._io import atomic_write_json, check_output
+from ._validation import choice, known_keys, whole_number
 from ._version import __version__
 from .checkpoints import CheckpointStore, checkpoint_dir, read_header
 from .errors import InputError
 from .results import RESULT_FORMAT, progress_text, run_record, summary
 
+if TYPE_CHECKING:
+    from .problem import ProblemOptions
+
 log = logging.getLogger("respfit.fit")
 
-__all__ = ["fit", "resume_fit", "DEFAULT_BUDGET", "CHECKPOINT_INTERVAL_S", "checkpoint_dir"]
+__all__ = ["fit", "resume_fit", "FitPlan", "IF_EXISTS", "DEFAULT_BUDGET", "CHECKPOINT_INTERVAL_S", "checkpoint_dir"]
 
 #: Evaluations a run may use unless told otherwise (100 generations of 200).
 DEFAULT_BUDGET = 20_000
@@ -46,9 +51,6 @@ DEFAULT_BUDGET = 20_000
 #: generation of a population optimiser (each takes longer), a few per second of the
 #: one-evaluation steps of nelder-mead and powell.
 CHECKPOINT_INTERVAL_S = 0.25
-#: The options a fit's checkpoints record (and --resume alone takes back).
-FIT_OPTIONS = ("optimizer", "states", "runs", "seed", "budget", "settings", "weights", "fair_reference",
-               "alpha", "model_settings", "adaptive_rule", "field_of_view", "violation_penalty")
 
 
 @dataclass(frozen=True)
@@ -129,34 +131,69 @@ def _capabilities(cls) -> dict:
     return {k: getattr(cls, k) for k in (*CAPABILITY_FLAGS, "fair_fitness", "equal_evaluations")}
 
 
-def _check_request(bundle, output, *, runs, seed, budget, workers, alpha, progress, model_settings,
-                   field_of_view, violation_penalty) -> Path:
-    """Argument checks that need no bundle (before anything is read or written)."""
+@dataclass(frozen=True)
+class FitPlan:
+    """Which runs a fit makes: ``states`` (None: every non-reference state), ``runs``
+    per state (run r uses seed ``seed + r``), ``budget`` evaluations per run, and
+    ``fair_reference``: an adaptive optimiser's result file, whose runs give each state
+    the comparison's weights and, for an optimiser that declares
+    ``equal_evaluations``, its budget (:func:`respfit.fairness.fair_terms`)."""
+
+    states: tuple[str, ...] | None = None
+    runs: int = 1
+    seed: int = 0
+    budget: int = DEFAULT_BUDGET
+    fair_reference: str | None = None
+
+    def __post_init__(self):
+        states = self.states
+        if isinstance(states, str):
+            states = None if states == "all" else (states,)
+        elif states is not None:
+            states = tuple(states)
+            if not states:
+                raise InputError("states: none given; give one or more state names, or None for every target state")
+        object.__setattr__(self, "states", states)
+        object.__setattr__(self, "runs", whole_number("--runs", self.runs))
+        object.__setattr__(self, "seed", whole_number("--seed", self.seed, low=0))
+        object.__setattr__(self, "budget", whole_number("--budget", self.budget, meaning="evaluations per run"))
+        if self.fair_reference is not None:
+            object.__setattr__(self, "fair_reference", str(Path(self.fair_reference).resolve()))
+
+    def to_dict(self) -> dict:
+        return {"states": None if self.states is None else list(self.states), "runs": self.runs, "seed": self.seed,
+                "budget": self.budget, "fair_reference": self.fair_reference}
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+#: What to do when the result (or an interrupted fit's checkpoints) already exists.
+IF_EXISTS = ("fail", "resume", "replace")
+
+
+def _check_output(bundle, output) -> Path:
+    """The result file's path, checked before anything is read or written."""
     output = check_output(output, protect=[bundle], what="-o")
     if output.suffix.lower() != ".json":
         raise InputError(f"-o {output}: the result file must end in .json")
     if output.is_dir():
         raise InputError(f"-o {output}: is a folder; give the name of a result file")
-    for name, value in (("--runs", runs), ("--budget", budget)):
-        whole_number(name, value)
-    if workers is not None:
-        whole_number("--workers", workers)
-    whole_number("--seed", seed, low=0)
-    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not (math.isfinite(alpha) and 0 <= alpha <= 1):
-        raise InputError(f"alpha: expected a number in [0, 1] (the diaphragm's weight, 0.33 in the source), got {alpha!r}")
-    if progress is not None and not callable(progress):
-        raise InputError(f"progress: expected a function taking one line of text, got {type(progress).__name__}")
-    from .model.respiration import ModelSettings
-
-    ModelSettings.from_mapping(model_settings)
-    if not isinstance(field_of_view, bool):
-        raise InputError(f"field_of_view: expected True or False, got {field_of_view!r}")
-    from .problem import is_violation_penalty
-
-    if not is_violation_penalty(violation_penalty):
-        raise InputError(f"--violation-penalty: expected a number >= 0 (mm of objective per mm of link "
-                         f"violation), got {violation_penalty!r}")
     return output
+
+
+def _optimizer_choice(optimizer):
+    """``(name, class, settings given)`` of a registered name or an optimiser instance
+    (settings given to its constructor, not set up)."""
+    from .optimizers import Optimizer, get_optimizer_class
+
+    if isinstance(optimizer, Optimizer):
+        return optimizer.label(), type(optimizer), optimizer.get_settings()
+    if not isinstance(optimizer, str):
+        raise InputError(f"optimizer: expected a registered name (respfit optimizers lists them) or an optimiser "
+                         f"instance (respfit.optimizers.get_optimizer(name, **settings)), got {type(optimizer).__name__}")
+    return optimizer, get_optimizer_class(optimizer), {}
 
 
 def _states(patient, states) -> list[str]:
@@ -179,59 +216,55 @@ def _states(patient, states) -> list[str]:
     return states
 
 
-def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Sequence[str] | str | None = None,
-        runs: int = 1, seed: int = 0, budget: int = DEFAULT_BUDGET, workers: int | None = None, evaluator=None,
-        settings: dict | None = None, weights=None, fair_reference: str | os.PathLike | None = None,
-        alpha: float = 0.33, output: str | os.PathLike, resume: bool = False, force: bool = False,
-        model_settings: dict | None = None, adaptive_rule: str = "inverse", field_of_view: bool = True,
-        violation_penalty: float = 0.0,
+def fit(bundle: str | os.PathLike, *, output: str | os.PathLike, problem: ProblemOptions | None = None,
+        optimizer="adaptive-ea", plan: FitPlan | None = None, if_exists: str = "fail", workers=None,
         progress: Callable[[str], None] | None = None) -> dict:
-    """Fit ``states`` (default every non-reference state) of a bundle; write and
-    return the result (the dict written to ``output``, JSON, docs/result-format.md).
+    """Fit the target states of a bundle; write and return the result (the dict
+    written to ``output``, JSON, docs/result-format.md).
 
-    optimizer, settings : a registered optimiser and its settings. runs, seed : run r
-    uses seed ``seed + r``. budget : evaluations per run. workers : processes for the
-    batch evaluation (default one per usable core); or ``evaluator``, any
-    :mod:`respfit.parallel` evaluator (the caller closes it). weights : fixed weights
-    by organ (or in objective order) for an optimiser without adaptive fitness.
-    fair_reference : an adaptive optimiser's result file: the comparison's fairness
-    rules (:func:`respfit.fairness.fair_terms`) give each state's weights and, for an
-    optimiser that declares ``equal_evaluations``, its budget. alpha : the plain /
-    initial weight of the diaphragm (0.33). adaptive_rule : the adaptive weighting,
-    ``"inverse"`` (the source's) or ``"proportional"``. field_of_view : the
-    field-of-view rule of the metric (docs/method.md section 4; False turns it off).
-    violation_penalty : lambda >= 0 adds lambda times each organ's RMS link violation
-    (mm) to its objective (:class:`respfit.problem.ProblemSpec`; 0, the default, is
-    the source's E_RMS).
-    resume : continue from the
-    checkpoints next to ``output``; refused (listing what differs) if they were made
-    with other options.
+    problem : the :class:`respfit.problem.ProblemOptions` (default: the source's problem).
+    optimizer : a registered name, or an optimiser instance carrying its settings
+      (``respfit.optimizers.get_optimizer("adaptive-ea", population_size=100)``).
+    plan : the :class:`FitPlan` (states, runs, seed, budget, fairness reference).
+    if_exists : ``"fail"`` (default) refuses an existing result or an interrupted fit's
+      checkpoints; ``"resume"`` continues from the checkpoints next to ``output``
+      (refused, listing what differs, if they were made with other options);
+      ``"replace"`` starts afresh.
+    workers : processes for the batch evaluation (default one per usable core), or any
+      :mod:`respfit.parallel` evaluator (the caller closes it).
+    progress : a function taking one line of text per progress report (default: the log).
     """
-    from .optimizers import get_optimizer, get_optimizer_class
+    from .optimizers import get_optimizer
     from .patient import load_patient
+    from .problem import ProblemOptions, RespirationProblem
 
-    output = _check_request(bundle, output, runs=runs, seed=seed, budget=budget, workers=workers, alpha=alpha,
-                            progress=progress, model_settings=model_settings, field_of_view=field_of_view,
-                            violation_penalty=violation_penalty)
-    if weights is not None and fair_reference is not None:
+    output = _check_output(bundle, output)
+    problem = ProblemOptions() if problem is None else problem
+    plan = FitPlan() if plan is None else plan
+    if not isinstance(problem, ProblemOptions):
+        raise InputError(f"problem: expected a respfit.problem.ProblemOptions, got {type(problem).__name__}")
+    if not isinstance(plan, FitPlan):
+        raise InputError(f"plan: expected a respfit.fit.FitPlan, got {type(plan).__name__}")
+    choice("if_exists", if_exists, IF_EXISTS)
+    if progress is not None and not callable(progress):
+        raise InputError(f"progress: expected a function taking one line of text, got {type(progress).__name__}")
+    evaluator = workers if callable(workers) else None
+    if evaluator is None and workers is not None:
+        whole_number("--workers", workers)
+    if problem.weights is not None and plan.fair_reference is not None:
         raise InputError("weights and fair_reference: give one (fair_reference takes the weights from a result)")
-    opt_cls = get_optimizer_class(optimizer)
-    full_settings = get_optimizer(optimizer, **dict(settings or {})).validated_settings()  # checked before any work
+    name, opt_cls, settings = _optimizer_choice(optimizer)
+    full_settings = get_optimizer(name, **settings).validated_settings()  # checked before any work
     patient = load_patient(bundle)
-    states = _states(patient, states)
-    problems = _problem_terms(opt_cls, patient, states, budget=budget, weights=weights, fair_reference=fair_reference,
-                              alpha=alpha, adaptive_rule=adaptive_rule)
+    states = _states(patient, plan.states)
+    terms = _problem_terms(opt_cls, problem, states, plan)
     header = {
         "bundle": str(patient.path.resolve()), "bundle_manifest_sha256": patient.manifest_sha256,
-        "optimizer": optimizer, "settings": full_settings, "seed": int(seed), "budget": int(budget),
-        "runs": int(runs), "states": list(states), "alpha": float(alpha),
-        "weights": None if weights is None else (dict(weights) if isinstance(weights, dict) else [float(w) for w in weights]),
-        "fair_reference": None if fair_reference is None else str(Path(fair_reference).resolve()),
-        "model_settings": dict(model_settings or {}), "adaptive_rule": adaptive_rule,
-        "field_of_view": bool(field_of_view), "violation_penalty": float(violation_penalty),
+        "optimizer": name, "settings": full_settings, "problem": problem.to_dict(),
+        "plan": {**plan.to_dict(), "states": list(states)},
     }
     store = CheckpointStore(output)
-    store.open(header, resume=resume, force=force)
+    store.open(header, resume=if_exists == "resume", force=if_exists == "replace")
 
     from .parallel import evaluator_for
 
@@ -239,38 +272,33 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
     evaluator = evaluator_for(workers) if own_evaluator else evaluator
     n_workers = getattr(evaluator, "workers", None)
     log.info("fitting with %s, budget %d evaluations per run, %s worker(s); result -> %s",
-             optimizer, budget, n_workers, output)
+             name, plan.budget, n_workers, output)
     result = {
         "format": RESULT_FORMAT, "respfit_version": __version__,
         "bundle": str(patient.path.resolve()), "bundle_manifest_sha256": patient.manifest_sha256,
         "objectives": None,
-        "optimizer": {"name": optimizer, "package_version": _package_version(opt_cls), "settings": full_settings,
+        "optimizer": {"name": name, "package_version": _package_version(opt_cls), "settings": full_settings,
                       "capabilities": _capabilities(opt_cls)},
-        "budget": int(budget), "seed": int(seed), "runs_per_state": int(runs), "workers": n_workers, "runs": [],
+        "budget": plan.budget, "seed": plan.seed, "runs_per_state": plan.runs, "workers": n_workers, "runs": [],
     }
     from .warmup import warm_up
 
-    warm_up(patient.path, states[0], model_settings=model_settings,
-            problem_options={"field_of_view": field_of_view, "violation_penalty": violation_penalty},
-            workers=n_workers, report=progress)
+    warm_up(patient.path, states[0], options=problem, workers=n_workers, report=progress)
     try:
         for state in states:
-            terms = problems[state]
-            from .problem import RespirationProblem
-
-            problem = RespirationProblem(patient, state, scalarization=terms["scalarization"], evaluator=evaluator,
-                                         model_settings=model_settings, field_of_view=field_of_view,
-                                         violation_penalty=violation_penalty)
-            result["objectives"] = list(problem.objective_names)
-            identity = problem.identity_report()
-            for r in range(runs):
-                key = RunKey(state, r, int(seed) + r)
-                record = store.finished(key.slug) if resume else None
+            rp = RespirationProblem(patient, state, options=problem, scalarization=terms[state]["scalarization"],
+                                    evaluator=evaluator)
+            result["objectives"] = list(rp.objective_names)
+            identity = rp.identity_report()
+            for r in range(plan.runs):
+                key = RunKey(state, r, plan.seed + r)
+                record = store.finished(key.slug) if if_exists == "resume" else None
                 if record is not None:
                     log.info("%s: finished before, kept", key.slug)
                 else:
-                    record = _run_one(key, problem, identity, store, optimizer=optimizer, settings=settings,
-                                      budget=terms["budget"], runs_total=runs, resume=resume, progress=progress)
+                    record = _run_one(key, rp, identity, store, optimizer=name, settings=settings,
+                                      budget=terms[state]["budget"], runs_total=plan.runs,
+                                      resume=if_exists == "resume", progress=progress)
                     store.save_finished(key.slug, record)
                 result["runs"].append(record)
     finally:
@@ -282,22 +310,21 @@ def fit(bundle: str | os.PathLike, *, optimizer: str = "adaptive-ea", states: Se
     return result
 
 
-def _problem_terms(opt_cls, patient, states, *, budget, weights, fair_reference, alpha, adaptive_rule) -> dict:
+def _problem_terms(opt_cls, problem, states, plan: FitPlan) -> dict:
     """Per state: the scalarisation spec and the budget (fairness rules applied)."""
     from .fairness import fair_terms, reference_runs
     from .model import respiration
-    from .problem import scalarization_spec
 
     out = {}
     for state in states:
-        w, b = weights, budget
-        if fair_reference is not None:
-            terms = fair_terms(opt_cls, reference_runs(fair_reference, state))
-            log.info("%s: %s (from %s)", state, terms.reason, fair_reference)
-            w = terms.weights
-            b = terms.budget if terms.budget is not None else budget
-        out[state] = {"scalarization": scalarization_spec(opt_cls, respiration.RespirationModel.organs, alpha=alpha, weights=w,
-                                                          adaptive_rule=adaptive_rule), "budget": int(b)}
+        weights, budget = None, plan.budget
+        if plan.fair_reference is not None:
+            terms = fair_terms(opt_cls, reference_runs(plan.fair_reference, state))
+            log.info("%s: %s (from %s)", state, terms.reason, plan.fair_reference)
+            weights = terms.weights
+            budget = terms.budget if terms.budget is not None else plan.budget
+        organs = respiration.RespirationModel.organs  # the objective columns the model declares
+        out[state] = {"scalarization": problem.scalarization(opt_cls, organs, weights=weights), "budget": int(budget)}
     return out
 
 
@@ -322,16 +349,24 @@ def _run_one(key: RunKey, problem, identity: dict, store: CheckpointStore, *, op
                       wall=time.perf_counter() - t0)
 
 
-def resume_fit(output: str | os.PathLike, *, workers: int | None = None, evaluator=None,
-               progress: Callable[[str], None] | None = None, **given) -> dict:
+def resume_fit(output: str | os.PathLike, *, workers=None, progress: Callable[[str], None] | None = None,
+               **given) -> dict:
     """Continue the interrupted fit of ``output`` with the options its checkpoints
-    recorded. Options in ``given`` (any of :data:`FIT_OPTIONS`) must agree with them;
+    recorded. ``given`` options (``bundle``, ``optimizer``, any field of
+    :class:`respfit.problem.ProblemOptions` or :class:`FitPlan`) must agree with them;
     the checkpoint store's refusal lists every one that differs."""
+    from .problem import ProblemOptions
+
     header = read_header(output)
-    unknown = sorted(set(given) - set(FIT_OPTIONS) - {"bundle"})
-    if unknown:
-        raise InputError(f"resume_fit: unknown option(s) {', '.join(unknown)}; valid: {', '.join(FIT_OPTIONS)}")
-    options = {k: header[k] for k in FIT_OPTIONS if k in header}
-    bundle = given.pop("bundle", None) or header["bundle"]
-    return fit(bundle, output=output, resume=True, workers=workers, evaluator=evaluator, progress=progress,
-               **{**options, **given})
+    valid = ("bundle", "optimizer") + ProblemOptions.names() + FitPlan.names()
+    known_keys("resume_fit", given, valid, what="option")
+    problem = {**header["problem"], **{k: v for k, v in given.items() if k in ProblemOptions.names()}}
+    plan = {**header["plan"], **{k: v for k, v in given.items() if k in FitPlan.names()}}
+    optimizer = given.get("optimizer", header["optimizer"])
+    if optimizer == header["optimizer"]:
+        from .optimizers import get_optimizer
+
+        optimizer = get_optimizer(optimizer, **header["settings"])
+    return fit(given.get("bundle") or header["bundle"], output=output, if_exists="resume", workers=workers,
+               progress=progress, problem=ProblemOptions.from_mapping(problem, source=f"{output} checkpoints"),
+               optimizer=optimizer, plan=FitPlan(**plan))

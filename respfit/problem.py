@@ -1,11 +1,15 @@
 """The fitting problem: one patient bundle, one target breathing state.
 
-A :class:`ProblemSpec` is what defines a problem: the bundle (path and the sha256 of
-its manifest), the target state, the model's settings, the parameter ranges, the
-metric's quadrature rule and the scalarisation (how the per-organ errors become one
-fitness, docs/method.md section 5). It is a plain, JSON-serialisable value: every
-fit result records it whole (``spec.to_dict()``), and ``show``, ``evaluate`` and
-the study's workers rebuild the identical problem from it (:func:`build_problem`).
+:class:`ProblemOptions` holds everything a user chooses about a problem besides the
+bundle and the state (the weighting, the model's settings, the parameter ranges, the
+metric's quadrature rule, the field-of-view rule, the violation penalty): one frozen
+value that ``fit``, the command line and study files build the same way. A
+:class:`ProblemSpec` is what defines a problem: the bundle (path and the sha256 of its
+manifest), the target state, the options and the scalarisation it is run with (how
+the per-organ errors become one fitness, docs/method.md section 5). It is a plain,
+JSON-serialisable value: every fit result records it whole (``spec.to_dict()``), and
+``show``, ``evaluate`` and the study's workers rebuild the identical problem from it
+(:func:`build_problem`).
 
 A :class:`RespirationProblem` is the objective every optimiser sees (the protocol of
 :mod:`respfit.optimizers.driver`): ``bounds`` ``(15, 2)`` (the model's parameter
@@ -29,108 +33,154 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from ._validation import boolean, choice, known_keys, number
 from .errors import BundleError, InputError, SettingsError
 from .field_of_view import FieldOfView
 from .metrics import SurfaceMetric
-from .organs import ALPHA_ORGAN
 from .model.violations import link_residuals, link_violations, rms_mm
-from .optimizers.fitness import DEFAULT_ALPHA, AdaptiveWeightedSum, WeightedSum
+from .optimizers.fitness import DEFAULT_ALPHA, AdaptiveWeightedSum
+from .optimizers.scalarization import (alpha_weights, make_scalarization, scalarization_record, scalarization_spec,
+                                       weights_by_name)
+from .organs import ALPHA_ORGAN, DEFORMED
 from .patient import Patient
 
 SPEC_FORMAT = "respfit-problem/1"
-SCALARIZATION_KINDS = ("weighted-sum", "adaptive")
 
 
-def alpha_weights(alpha: float, objective_names) -> dict[str, float]:
-    """The source's plain weights by organ: ``alpha`` for the diaphragm, ``1 - alpha``
-    shared equally by the other organs (for liver and diaphragm: alpha E_d + (1 -
-    alpha) E_l, docs/method.md section 5)."""
-    if isinstance(alpha, bool) or not isinstance(alpha, (int, float, np.floating)) or not 0.0 <= float(alpha) <= 1.0:
-        raise SettingsError(f"alpha: expected a number in [0, 1] (the diaphragm's weight), got {alpha!r}")
-    names = list(objective_names)
-    if ALPHA_ORGAN not in names:
-        raise SettingsError(f"alpha weighs the {ALPHA_ORGAN}'s error, which is not an objective here "
-                            f"({', '.join(names)}); give the weights by organ instead")
-    rest = (1.0 - float(alpha)) / (len(names) - 1) if len(names) > 1 else 0.0
-    return {o: (float(alpha) if o == ALPHA_ORGAN else rest) for o in names}
+@dataclass(frozen=True)
+class ProblemOptions:
+    """Everything that defines a fitting problem besides the bundle and the target
+    state: one frozen, checked, serialisable value, the same for ``fit``, the command
+    line (one flag per field), a study file's ``[problem]`` table and every record.
 
+    alpha : the plain (and, for an adaptive optimiser, the initial) weight of the
+      diaphragm's E_RMS; the liver's is ``1 - alpha`` (docs/method.md section 5; 0.33).
+    adaptive_rule : the adaptive weighting, ``"inverse"`` (the source's w = alpha / E*)
+      or ``"proportional"`` (w = alpha E*).
+    weights : fixed weights by organ (or in objective order) for an optimiser without
+      adaptive fitness (None: the plain weights of ``alpha``).
+    model_settings : settings of the respiration model
+      (:class:`respfit.model.respiration.ModelSettings`: membership, ramp_mm, the solver's).
+    ranges : parameter range overrides ``{name: (low, high)}`` (None: the defaults).
+    metric_rule : the quadrature rule of E_RMS (None: the metric's default).
+    field_of_view : apply the field-of-view rule (docs/method.md section 4): where the
+      target organ touches its image's border, the part of the simulated surface beyond
+      it is left out of E_RMS (:mod:`respfit.field_of_view`).
+    violation_penalty : lambda >= 0; each organ's objective becomes E_RMS + lambda * (the
+      RMS, mm, of that organ's link violations: :mod:`respfit.model.violations`), so a
+      fit prefers shapes the model's own material limits allow (0: the source's E_RMS).
+    """
 
-def weights_by_organ(weights, objective_names, *, what: str = "weights") -> dict[str, float]:
-    """``weights`` given as a mapping organ -> weight, or as a sequence in the order of
-    ``objective_names``, as a dict in that order (every organ exactly once)."""
-    names = list(objective_names)
-    if isinstance(weights, dict):
-        unknown = sorted(set(weights) - set(names))
-        missing = [o for o in names if o not in weights]
-        if unknown or missing:
-            raise SettingsError(f"{what}: expected one weight per organ ({', '.join(names)}); "
-                                + (f"unknown {', '.join(map(str, unknown))}" if unknown else f"missing {', '.join(missing)}"))
-        values = [weights[o] for o in names]
-    else:
+    alpha: float = DEFAULT_ALPHA
+    adaptive_rule: str = "inverse"
+    weights: dict | None = None
+    model_settings: dict = field(default_factory=dict)
+    ranges: dict | None = None
+    metric_rule: str | None = None
+    field_of_view: bool = True
+    violation_penalty: float = 0.0
+
+    def __post_init__(self):
+        from .model.parameters import ParameterSpace
+        from .model.respiration import ModelSettings
+        from .quadrature import RULES
+
+        set_ = functools.partial(object.__setattr__, self)
+        set_("alpha", number("alpha", self.alpha, low=0.0, high=1.0, meaning=f"the {ALPHA_ORGAN}'s weight",
+                             error=SettingsError))
+        choice("adaptive weighting rule", self.adaptive_rule, AdaptiveWeightedSum.RULES, error=SettingsError)
+        if self.weights is not None:
+            set_("weights", weights_by_name(self.weights, DEFORMED))
+        ModelSettings.from_mapping(self.model_settings)
+        set_("model_settings", dict(self.model_settings or {}))
+        if self.ranges is not None:
+            if not isinstance(self.ranges, dict):
+                raise SettingsError(f"ranges: expected a mapping of parameter name -> (low, high), got {self.ranges!r}")
+            ranges = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in self.ranges.items()}
+            ParameterSpace(ranges)
+            set_("ranges", ranges)
+        if self.metric_rule is not None:
+            choice("metric rule", self.metric_rule, tuple(RULES), error=SettingsError)
+        boolean("field_of_view", self.field_of_view, error=SettingsError)
+        set_("violation_penalty", number("violation_penalty", self.violation_penalty, low=0.0,
+                                         meaning="mm of objective per mm of link violation", error=SettingsError))
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        """The field names: the keys of :meth:`to_dict` and of a study file's ``[problem]`` table."""
+        return tuple(f.name for f in fields(cls))
+
+    def to_dict(self) -> dict:
+        """The JSON form (ranges as [low, high] lists)."""
+        out = {f: getattr(self, f) for f in self.names()}
+        out["model_settings"] = dict(self.model_settings)
+        out["weights"] = None if self.weights is None else dict(self.weights)
+        if self.ranges is not None:
+            out["ranges"] = {k: [float(x) for x in v] for k, v in self.ranges.items()}
+        return out
+
+    @classmethod
+    def from_mapping(cls, data, *, source: str = "problem options") -> "ProblemOptions":
+        """From a mapping of field names (a study file's ``[problem]`` table, a checkpoint
+        header, a spec): an unknown key names the closest valid one; a bad value names
+        ``source`` and the key."""
+        if data is None:
+            return cls()
+        if not isinstance(data, dict):
+            raise InputError(f"{source}: expected a table of problem options, got {type(data).__name__}")
+        known_keys(source, data, cls.names(), what="option")
         try:
-            values = list(weights)
-        except TypeError:
-            raise SettingsError(f"{what}: expected a mapping organ -> weight or one number per organ "
-                                f"({', '.join(names)}), got {weights!r}") from None
-        if len(values) != len(names):
-            raise SettingsError(f"{what}: got {len(values)} values; expected {len(names)}, one per organ ({', '.join(names)})")
-    out = {}
-    for o, v in zip(names, values):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not np.isfinite(v) or v < 0:
-            raise SettingsError(f"{what}: {o}: expected a finite weight >= 0, got {v!r}")
-        out[o] = float(v)
-    if sum(out.values()) <= 0:
-        raise SettingsError(f"{what}: the weights are all zero; at least one organ must count")
-    return out
+            return cls(**data)
+        except (SettingsError, InputError) as exc:
+            raise InputError(f"{source}: {exc}") from None
+
+    def scalarization(self, optimizer_cls, objective_names=DEFORMED, *, weights=None) -> dict:
+        """The scalarisation spec an optimiser class is run with on these options
+        (:func:`respfit.optimizers.scalarization.scalarization_spec`); ``weights``
+        (the comparison's fairness rule) replace :attr:`weights` when given."""
+        return scalarization_spec(optimizer_cls, objective_names, alpha_name=ALPHA_ORGAN, alpha=self.alpha,
+                                  weights=self.weights if weights is None else weights,
+                                  adaptive_rule=self.adaptive_rule)
+
+    def plain_scalarization(self, objective_names=DEFORMED) -> dict:
+        """The plain fitness ``alpha E_d + (1 - alpha) E_l`` as a scalarisation spec."""
+        return {"kind": "weighted-sum", "weights": alpha_weights(self.alpha, objective_names, ALPHA_ORGAN)}
 
 
 @dataclass(frozen=True)
 class ProblemSpec:
     """What defines a fitting problem: a plain, serialisable value.
 
-    bundle : path of the patient bundle. bundle_manifest_sha256 : the sha256 of its
-    manifest when the spec was made ("" before a bundle was read); a rebuild refuses a
-    bundle whose manifest changed. state : the target state.
-    objectives : the organs whose E_RMS are the objective columns, in order (the model's
-    declaration; empty: the model's). model_settings : keyword settings of the
-    respiration model (:class:`respfit.model.respiration.ModelSettings`).
-    ranges : parameter range overrides {name: (low, high)} (None: the defaults).
-    metric_rule : the quadrature rule of E_RMS (None: the metric's default).
-    field_of_view : apply the field-of-view rule (docs/method.md section 4): where the
-    target organ touches its image's border, the part of the simulated surface beyond
-    it is left out of E_RMS (:mod:`respfit.field_of_view`). No effect without border
-    contact.
-    violation_penalty : lambda >= 0; each organ's objective becomes E_RMS + lambda * (the
-    RMS, mm, of that organ's link violations: :mod:`respfit.model.violations`), so a fit
-    prefers shapes the model's own material limits allow (0: the source's plain E_RMS).
-    scalarization : ``{"kind": "weighted-sum", "weights": {organ: w}}`` or ``{"kind":
-    "adaptive", "base_weights": {organ: w}, "rule": "inverse" | "proportional"}``
-    (docs/method.md section 5); None: the plain weighted sum with alpha 0.33.
+    bundle : path of the patient bundle. state : the target state. options : the
+    :class:`ProblemOptions`. scalarization : the weighting it is run with,
+    ``{"kind": "weighted-sum", "weights": {organ: w}}`` or ``{"kind": "adaptive",
+    "base_weights": {organ: w}, "rule": "inverse" | "proportional"}`` (docs/method.md
+    section 5; None: the plain weights of ``options.alpha``).
+    bundle_manifest_sha256 : the sha256 of the bundle's manifest when the spec was made
+    ("" before a bundle was read); a rebuild refuses a bundle whose manifest changed.
+    objectives : the organs whose E_RMS are the objective columns, in order (the
+    model's declaration; empty: the model's).
+
+    Its JSON form (:meth:`to_dict`, recorded whole in every fit result) is flat: the
+    options' fields beside bundle, state, scalarization, manifest and objectives.
     """
 
     bundle: str
     state: str
+    options: ProblemOptions = field(default_factory=ProblemOptions)
+    scalarization: dict | None = None
     bundle_manifest_sha256: str = ""
     objectives: tuple = ()
-    model_settings: dict = field(default_factory=dict)
-    ranges: dict | None = None
-    metric_rule: str | None = None
-    scalarization: dict | None = None
-    field_of_view: bool = True
-    violation_penalty: float = 0.0
 
     def to_dict(self) -> dict:
-        """The JSON form recorded in results (ranges as [low, high] lists)."""
-        d = asdict(self)
-        d["objectives"] = list(self.objectives)
-        if self.ranges is not None:
-            d["ranges"] = {k: [float(v) for v in r] for k, r in self.ranges.items()}
-        return {"format": SPEC_FORMAT, **d}
+        """The JSON form recorded in results."""
+        return {"format": SPEC_FORMAT, "bundle": self.bundle, "state": self.state,
+                "bundle_manifest_sha256": self.bundle_manifest_sha256, "objectives": list(self.objectives),
+                **self.options.to_dict(), "scalarization": self.scalarization}
 
     @classmethod
     def from_dict(cls, data: dict, *, source: str = "problem") -> "ProblemSpec":
@@ -141,23 +191,16 @@ class ProblemSpec:
         fmt = data.pop("format", SPEC_FORMAT)
         if fmt != SPEC_FORMAT:
             raise InputError(f"{source}: problem spec format {fmt!r}; this respfit reads {SPEC_FORMAT!r}")
-        names = {f for f in cls.__dataclass_fields__}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise InputError(f"{source}: unknown problem spec key(s) {', '.join(unknown)}; valid: {', '.join(sorted(names))}")
+        own = ("bundle", "state", "scalarization", "bundle_manifest_sha256", "objectives")
+        known_keys(source, data, own + ProblemOptions.names(), what="problem spec key")
         for key in ("bundle", "state"):
             if not isinstance(data.get(key), str):
                 raise InputError(f"{source}: {key}: expected a string, got {data.get(key)!r}")
-        if data.get("ranges") is not None:
-            data["ranges"] = {k: tuple(v) for k, v in data["ranges"].items()}
-        penalty = data.get("violation_penalty", 0.0)
-        if not is_violation_penalty(penalty):
-            raise InputError(f"{source}: violation_penalty: expected a number >= 0, got {penalty!r}")
-        if not isinstance(data.get("field_of_view", True), bool):
-            raise InputError(f"{source}: field_of_view: expected true or false, got {data['field_of_view']!r}")
-        data["objectives"] = tuple(data.get("objectives") or ())
-        data["model_settings"] = dict(data.get("model_settings") or {})
-        return cls(**data)
+        options = ProblemOptions.from_mapping({k: data[k] for k in ProblemOptions.names() if k in data}, source=source)
+        return cls(bundle=data["bundle"], state=data["state"], options=options,
+                   scalarization=data.get("scalarization"),
+                   bundle_manifest_sha256=str(data.get("bundle_manifest_sha256") or ""),
+                   objectives=tuple(data.get("objectives") or ()))
 
     @functools.cached_property
     def key(self) -> str:
@@ -166,95 +209,49 @@ class ProblemSpec:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:20]
 
 
-def make_scalarization(spec: dict | None, objective_names):
-    """The scalarisation object of a spec's ``scalarization`` entry (see
-    :class:`ProblemSpec`), its weights in the order of ``objective_names``."""
-    names = list(objective_names)
-    if spec is None:
-        return WeightedSum(list(alpha_weights(DEFAULT_ALPHA, names).values()))
-    if not isinstance(spec, dict) or spec.get("kind") not in SCALARIZATION_KINDS:
-        raise SettingsError(f"scalarization: expected {{'kind': one of {', '.join(SCALARIZATION_KINDS)}, ...}}, got {spec!r}")
-    if spec["kind"] == "weighted-sum":
-        w = weights_by_organ(spec.get("weights"), names, what="scalarization weights")
-        return WeightedSum(list(w.values()))
-    base = weights_by_organ(spec.get("base_weights"), names, what="scalarization base_weights")
-    return AdaptiveWeightedSum(list(base.values()), rule=spec.get("rule", "inverse"))
-
-
-def scalarization_spec(optimizer_cls, objective_names, *, alpha: float = DEFAULT_ALPHA, weights=None,
-                       adaptive_rule: str = "inverse") -> dict:
-    """The scalarisation an optimiser is run with, chosen by what it declares.
-
-    An optimiser that declares ``adaptive_fitness`` evolves its weights: the adaptive
-    weighting of docs/method.md section 5, from the plain weights of ``alpha``, with
-    the source's ``"inverse"`` rule or the ``"proportional"`` setting. Any other
-    optimiser gets fixed weights: ``weights`` when given (the evolved weights of an
-    adaptive result, the comparison's fairness rule, docs/method.md section 7), else
-    the plain fitness ``alpha E_d + (1 - alpha) E_l``. A multi-objective optimiser
-    searches the raw errors; the plain fitness only picks its reported compromise.
-    """
-    names = list(objective_names)
-    if getattr(optimizer_cls, "adaptive_fitness", False):
-        if weights is not None:
-            raise SettingsError(f"weights: {optimizer_cls.name or optimizer_cls.__name__} evolves its own weights "
-                                "(it declares adaptive_fitness); fixed weights are for the other optimisers")
-        if adaptive_rule not in AdaptiveWeightedSum.RULES:
-            raise SettingsError(f"adaptive weighting rule: got {adaptive_rule!r}; expected one of "
-                                f"{', '.join(AdaptiveWeightedSum.RULES)}")
-        return {"kind": "adaptive", "base_weights": alpha_weights(alpha, names), "rule": adaptive_rule}
-    if weights is not None:
-        return {"kind": "weighted-sum", "weights": weights_by_organ(weights, names)}
-    return {"kind": "weighted-sum", "weights": alpha_weights(alpha, names)}
-
-
 class RespirationProblem:
     """Per-organ errors of the respiration model against one target state.
 
     patient : a loaded bundle (:func:`respfit.load_patient`). state : a non-reference
-    state of it. scalarization : a scalarisation spec (see :class:`ProblemSpec`;
-    default the plain fitness). evaluator : how :meth:`evaluate` runs a batch
-    (:mod:`respfit.parallel`; default in this process). model_settings, ranges,
-    metric_rule, field_of_view : see :class:`ProblemSpec`.
+    state of it. options : :class:`ProblemOptions` (default: the source's problem).
+    scalarization : a scalarisation spec (see :class:`ProblemSpec`; default the plain
+    fitness of ``options.alpha``). evaluator : how :meth:`evaluate` runs a batch
+    (:mod:`respfit.parallel`; default in this process).
     """
 
-    def __init__(self, patient, state: str, *, scalarization: dict | None = None, evaluator=None,
-                 model_settings: dict | None = None, ranges: dict | None = None, metric_rule: str | None = None,
-                 field_of_view: bool = True, violation_penalty: float = 0.0):
+    def __init__(self, patient, state: str, *, options: ProblemOptions | None = None,
+                 scalarization: dict | None = None, evaluator=None):
         from .model.parameters import DEFAULT_SPACE, ParameterSpace
-        from .model.respiration import ModelSettings, RespirationModel
+        from .model.respiration import RespirationModel
 
         if not isinstance(patient, Patient):
             raise InputError(f"patient: expected a loaded bundle (respfit.load_patient(path)), got {type(patient).__name__}")
-        ModelSettings.from_mapping(model_settings)
+        options = ProblemOptions() if options is None else options
+        if not isinstance(options, ProblemOptions):
+            raise InputError(f"options: expected a respfit.problem.ProblemOptions, got {type(options).__name__}")
         patient.check_target_state(state)
-        if not is_violation_penalty(violation_penalty):
-            raise SettingsError(f"violation_penalty: expected a number >= 0 (mm of objective per mm of link "
-                                f"violation), got {violation_penalty!r}")
-        if not isinstance(field_of_view, bool):
-            raise InputError(f"field_of_view: expected True or False, got {field_of_view!r}")
         if evaluator is not None and not callable(evaluator):
             raise InputError(f"evaluator: expected a respfit.parallel evaluator, got {type(evaluator).__name__}")
         self.patient = patient
         self.state = state
-        self.space = ParameterSpace(ranges) if ranges else DEFAULT_SPACE
-        self.model = RespirationModel.from_patient(patient, space=self.space, **dict(model_settings or {}))
+        self.options = options
+        self.space = ParameterSpace(options.ranges) if options.ranges else DEFAULT_SPACE
+        self.model = RespirationModel.from_patient(patient, space=self.space, **options.model_settings)
         #: the organs whose E_RMS are the objective columns, in the model's order
         self.objective_names = tuple(self.model.organs)
         self.n_objectives = len(self.objective_names)
-        self.scalarization = make_scalarization(scalarization, self.objective_names)
+        given = scalarization if scalarization is not None else options.plain_scalarization(self.objective_names)
+        self.scalarization = make_scalarization(given, self.objective_names)
         self.spec = ProblemSpec(
-            bundle=str(patient.path), state=state, bundle_manifest_sha256=patient.manifest_sha256,
-            objectives=self.objective_names, model_settings=dict(model_settings or {}),
-            ranges=None if ranges is None else {k: tuple(v) for k, v in dict(ranges).items()},
-            metric_rule=metric_rule, scalarization=_scalarization_record(scalarization, self.scalarization,
-                                                                         self.objective_names),
-            field_of_view=field_of_view, violation_penalty=float(violation_penalty))
-        self.violation_penalty = float(violation_penalty)
-        kw = {} if metric_rule is None else {"rule": metric_rule}
+            bundle=str(patient.path), state=state, options=options,
+            scalarization=scalarization_record(given, self.scalarization, self.objective_names),
+            bundle_manifest_sha256=patient.manifest_sha256, objectives=self.objective_names)
+        self.violation_penalty = options.violation_penalty
+        kw = {} if options.metric_rule is None else {"rule": options.metric_rule}
         self.targets = {o: patient.surface(state, o) for o in self.objective_names}
         #: per organ, the target's field of view (None: the organ touches no image border,
         #: or the rule is off)
-        self.fields_of_view = {o: FieldOfView.of_target(patient, state, o) if field_of_view else None
+        self.fields_of_view = {o: FieldOfView.of_target(patient, state, o) if options.field_of_view else None
                                for o in self.objective_names}
         self.metrics = {o: SurfaceMetric(self.model.surfaces[o].faces, self.targets[o],
                                          field_of_view=self.fields_of_view[o], **kw)
@@ -356,18 +353,6 @@ class RespirationProblem:
         return f"RespirationProblem({self.name!r}, objectives={list(self.objective_names)})"
 
 
-def is_violation_penalty(value) -> bool:
-    """Whether ``value`` is a valid violation penalty lambda: a finite number >= 0."""
-    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and value >= 0
-
-
-def _scalarization_record(given: dict | None, scal, names) -> dict:
-    """The scalarisation entry a spec records: what was given, or the default made explicit."""
-    if given is not None and given.get("kind") == "adaptive":
-        return {"kind": "adaptive", "base_weights": dict(zip(names, map(float, scal.base_weights))), "rule": scal.rule}
-    return {"kind": "weighted-sum", "weights": dict(zip(names, map(float, scal.weights)))}
-
-
 def build_problem(spec: ProblemSpec | dict, *, evaluator=None, verify_hashes: bool = False,
                   check_manifest: bool = True) -> RespirationProblem:
     """The problem a :class:`ProblemSpec` (or its ``to_dict()`` form) defines: how
@@ -383,9 +368,8 @@ def build_problem(spec: ProblemSpec | dict, *, evaluator=None, verify_hashes: bo
         raise BundleError(f"bundle {spec.bundle}: its manifest changed since this problem was defined "
                           f"(sha256 {patient.manifest_sha256[:12]}..., recorded {spec.bundle_manifest_sha256[:12]}...); "
                           "the surfaces are not the ones that were fitted")
-    problem = RespirationProblem(patient, spec.state, scalarization=spec.scalarization, evaluator=evaluator,
-                                 model_settings=spec.model_settings, ranges=spec.ranges, metric_rule=spec.metric_rule,
-                                 field_of_view=spec.field_of_view, violation_penalty=spec.violation_penalty)
+    problem = RespirationProblem(patient, spec.state, options=spec.options, scalarization=spec.scalarization,
+                                 evaluator=evaluator)
     if spec.objectives and tuple(spec.objectives) != problem.objective_names:
         raise InputError(f"problem spec: objectives {list(spec.objectives)}; this respfit's model gives "
                          f"{list(problem.objective_names)}")

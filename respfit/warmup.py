@@ -56,7 +56,7 @@ def kernels_cached() -> bool:
     return all(any(states) for states in by_module.values())
 
 
-def _compile_problem(bundle: str, state: str, model_settings: dict, problem_options: dict) -> float:
+def _compile_problem(bundle: str, state: str, options) -> float:
     """Build the fitting problem (model sets, distance accelerators), measure the
     errors of the reference surfaces as given (read-only arrays: the no-motion errors)
     and as a simulation returns them (writable: a second signature of each kernel),
@@ -69,8 +69,7 @@ def _compile_problem(bundle: str, state: str, model_settings: dict, problem_opti
     from .problem import RespirationProblem
 
     t0 = time.perf_counter()
-    problem = RespirationProblem(load_patient(bundle, verify_hashes=False), state, model_settings=model_settings,
-                                 **problem_options)
+    problem = RespirationProblem(load_patient(bundle, verify_hashes=False), state, options=options)
     problem.identity_report()
     for organ in problem.objective_names:
         vertices = problem.model.surfaces[organ].vertices.copy()
@@ -103,8 +102,8 @@ def _compile_chainmail(bundle: str, model_settings: dict) -> float:
     return time.perf_counter() - t0
 
 
-def warm_up(bundle, state: str, *, model_settings: dict | None = None, problem_options: dict | None = None,
-            workers: int | None = 1, report: Callable[[str], None] | None = None) -> float:
+def warm_up(bundle, state: str, *, options=None, workers: int | None = 1,
+            report: Callable[[str], None] | None = None) -> float:
     """Make sure every kernel a fit of ``state`` of ``bundle`` uses is compiled and
     cached, before the fit's first generation (so that no generation pays for
     compiling and the worker processes load instead of each compiling the same).
@@ -113,14 +112,16 @@ def warm_up(bundle, state: str, *, model_settings: dict | None = None, problem_o
     nothing. Otherwise it says ``compiling the model's kernels (first run only, about
     N s)`` through ``report`` (default: the log) and compiles, in two processes at once
     when ``workers >= 2`` (the ChainMail solver in one, everything else in the other),
-    else in this process. ``model_settings`` and ``problem_options`` (keywords of
-    :class:`respfit.problem.RespirationProblem`, e.g. ``field_of_view``) as the fit's.
-    Returns the seconds spent."""
+    else in this process. ``options``: the fit's
+    :class:`respfit.problem.ProblemOptions` (None: the defaults). Returns the seconds spent."""
     report = report or log.info
     t0 = time.perf_counter()
     if kernels_cached():
         return time.perf_counter() - t0
-    settings, options = dict(model_settings or {}), dict(problem_options or {})
+    if options is None:
+        from .problem import ProblemOptions
+
+        options = ProblemOptions()
     if all(_has_valid_cache(d) is None for d in KERNELS):
         report("compiling the model's kernels (no writable cache folder, so every run compiles: "
                "set NUMBA_CACHE_DIR to a writable folder)")
@@ -136,8 +137,8 @@ def warm_up(bundle, state: str, *, model_settings: dict | None = None, problem_o
         pool = cf.ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("spawn"),
                                       initializer=init_worker)
         try:
-            futures = [submit_quietly(pool, _compile_chainmail, str(bundle), settings),
-                       submit_quietly(pool, _compile_problem, str(bundle), state, settings, options)]
+            futures = [submit_quietly(pool, _compile_chainmail, str(bundle), options.model_settings),
+                       submit_quietly(pool, _compile_problem, str(bundle), state, options)]
             for f in futures:
                 f.result()
         except BrokenProcessPool:
@@ -147,7 +148,7 @@ def warm_up(bundle, state: str, *, model_settings: dict | None = None, problem_o
             raise
         pool.shutdown(wait=True)
     else:
-        _compile_problem(str(bundle), state, settings, options)
+        _compile_problem(str(bundle), state, options)
     seconds = time.perf_counter() - t0
     log.info("kernels compiled and cached in %.0f s%s", seconds,
              f" ({cache_dir()})" if cache_dir() is not None else "")

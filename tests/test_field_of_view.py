@@ -106,15 +106,17 @@ def cut_and_whole_pair(tmp_path_factory):
 
 
 def fit_pair(bundle, out, field_of_view):
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
+    from respfit.optimizers import get_optimizer
+    from respfit.problem import ProblemOptions
 
-    return fit(bundle.path, optimizer="adaptive-ea", budget=160, seed=1, settings={"population_size": 16},
-               output=out, workers=1, field_of_view=field_of_view)["runs"][0]
+    return fit(bundle.path, output=out, optimizer=get_optimizer("adaptive-ea", population_size=16),
+               plan=FitPlan(budget=160, seed=1), problem=ProblemOptions(field_of_view=field_of_view), workers=1)["runs"][0]
 
 
 @pytest.mark.slow
 def test_a_cut_target_is_fitted_without_an_error_band_and_an_uncut_one_as_before(cut_and_whole_pair):
-    from respfit.problem import RespirationProblem
+    from respfit.problem import ProblemOptions, RespirationProblem
 
     folder, bundles = cut_and_whole_pair
     cut, whole = bundles["cut"], bundles["whole"]
@@ -136,7 +138,7 @@ def test_a_cut_target_is_fitted_without_an_error_band_and_an_uncut_one_as_before
     # gives; the rule off, the surface beyond the border measures the closing cap instead
     x = run["best_vector"]
     with_rule = RespirationProblem(cut, "exhale").error_surfaces(x)
-    without = RespirationProblem(cut, "exhale", field_of_view=False).error_surfaces(x)
+    without = RespirationProblem(cut, "exhale", options=ProblemOptions(field_of_view=False)).error_surfaces(x)
     uncut = RespirationProblem(whole, "exhale").error_surfaces(x)
     d, d_off, d_uncut = (m["diaphragm"][1] for m in (with_rule, without, uncut))
     kept = ~np.isnan(d)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -16,8 +17,9 @@ from respfit.errors import InputError, SettingsError
 from respfit.checkpoints import checkpoint_dir
 from respfit.cli._common import parse_settings
 from respfit.fairness import fair_terms, reference_runs
-from respfit.fit import fit, resume_fit
-from respfit.optimizers import get_optimizer_class
+from respfit.fit import FitPlan, fit, resume_fit
+from respfit.optimizers import get_optimizer, get_optimizer_class
+from respfit.problem import ProblemOptions
 from respfit.results import load_result
 
 SMALL = {"population_size": 16}
@@ -27,8 +29,8 @@ BUDGET = 80
 @pytest.fixture(scope="module")
 def adaptive_result(toy_bundle, tmp_path_factory):
     out = tmp_path_factory.mktemp("fit") / "adaptive.json"
-    return out, fit(toy_bundle.path, optimizer="adaptive-ea", budget=BUDGET, seed=3, settings=SMALL, output=out,
-                    workers=1)
+    return out, fit(toy_bundle.path, output=out, optimizer=get_optimizer("adaptive-ea", **SMALL),
+                    plan=FitPlan(budget=BUDGET, seed=3), workers=1)
 
 
 def test_result_file_holds_what_a_user_needs(adaptive_result, toy_bundle):
@@ -70,8 +72,8 @@ def test_result_file_holds_what_a_user_needs(adaptive_result, toy_bundle):
 
 def test_one_seed_gives_the_same_result(adaptive_result, toy_bundle, tmp_path):
     _, first = adaptive_result
-    again = fit(toy_bundle.path, optimizer="adaptive-ea", budget=BUDGET, seed=3, settings=SMALL,
-                output=tmp_path / "again.json", workers=2)  # a process pool gives the serial result
+    again = fit(toy_bundle.path, output=tmp_path / "again.json", optimizer=get_optimizer("adaptive-ea", **SMALL),
+                plan=FitPlan(budget=BUDGET, seed=3), workers=2)  # a process pool gives the serial result
     assert again["runs"][0]["best_vector"] == first["runs"][0]["best_vector"]
     assert again["runs"][0]["history"] == first["runs"][0]["history"]
 
@@ -96,18 +98,19 @@ def test_interrupted_fit_resumes_to_the_uninterrupted_result(adaptive_result, to
     fit_module._Progress.__init__.__defaults__ = (0.0, None)  # report every generation
     try:
         with pytest.raises(KeyboardInterrupt):
-            fit(toy_bundle.path, optimizer="adaptive-ea", budget=BUDGET, seed=3, settings=SMALL, output=out,
-                progress=stop_after_three, workers=1)
+            fit(toy_bundle.path, output=out, optimizer=get_optimizer("adaptive-ea", **SMALL),
+                plan=FitPlan(budget=BUDGET, seed=3), workers=1, progress=stop_after_three)
     finally:
         fit_module._Progress.__init__.__defaults__ = fit_module_every
     assert not out.exists() and (checkpoint_dir(out) / "exhale-run00.pkl").is_file()
-    with pytest.raises(InputError, match="(?s)other options.*seed: 3 then, 4 now.*settings.population_size: 16 then, 20 now"):  # every difference
-        fit(toy_bundle.path, optimizer="adaptive-ea", budget=BUDGET, seed=4, settings={"population_size": 20},
-            output=out, resume=True, workers=1)
-    with pytest.raises(InputError, match="(?s)other options.*budget: 80 then, 90 now"):
+    with pytest.raises(InputError, match="(?s)other options.*plan.seed: 3 then, 4 now.*settings.population_size: 16 then, 20 now"):  # every difference
+        fit(toy_bundle.path, output=out, optimizer=get_optimizer("adaptive-ea", population_size=20),
+            plan=FitPlan(budget=BUDGET, seed=4), if_exists="resume", workers=1)
+    with pytest.raises(InputError, match="(?s)other options.*plan.budget: 80 then, 90 now"):
         resume_fit(out, budget=90, workers=1)
     with pytest.raises(InputError, match="an interrupted fit has checkpoints.*--resume"):
-        fit(toy_bundle.path, optimizer="adaptive-ea", budget=BUDGET, seed=3, settings=SMALL, output=out, workers=1)
+        fit(toy_bundle.path, output=out, optimizer=get_optimizer("adaptive-ea", **SMALL),
+            plan=FitPlan(budget=BUDGET, seed=3), workers=1)
     resumed = resume_fit(out, workers=1, seed=3)  # the options come from the checkpoints
     assert resumed["runs"][0]["best_vector"] == full["runs"][0]["best_vector"]
     assert resumed["runs"][0]["history"] == full["runs"][0]["history"]
@@ -118,8 +121,8 @@ def test_killed_process_resumes_to_the_same_result(toy_bundle, tmp_path):
     """A real SIGKILL in the middle of a fit, then --resume. The budget is large enough
     (about 125 generations, several seconds) that the kill lands mid-run."""
     budget = 2000
-    full = fit(toy_bundle.path, optimizer="adaptive-ea", budget=budget, seed=3, settings=SMALL,
-               output=tmp_path / "full.json", workers=1)
+    full = fit(toy_bundle.path, output=tmp_path / "full.json", optimizer=get_optimizer("adaptive-ea", **SMALL),
+               plan=FitPlan(budget=budget, seed=3), workers=1)
     out = tmp_path / "killed.json"
     args = [sys.executable, "-m", "respfit", "fit", str(toy_bundle.path), "--budget", str(budget), "--seed", "3",
             "--set", "population_size=16", "--workers", "1", "-o", str(out)]
@@ -195,25 +198,31 @@ def test_bad_input_is_a_clear_error(toy_bundle, tmp_path, capsys, monkeypatch):
     assert not list(tmp_path.iterdir())  # no result, no checkpoints
 
 
-@pytest.mark.parametrize("kwargs, error, message", [
-    ({"alpha": 5}, InputError, "alpha: expected a number in"),
-    ({"alpha": "x"}, InputError, "alpha: expected a number in"),
-    ({"optimizer": "nelder-mead", "weights": (1, 2, 3)}, SettingsError, "weights: got 3 values; expected 2"),
-    ({"optimizer": "nelder-mead", "weights": "ab"}, SettingsError, "expected a finite weight"),
-    ({"optimizer": "nelder-mead", "weights": {"liver": 1}}, SettingsError, "missing diaphragm"),
-    ({"model_settings": {"foo": 1}}, SettingsError, "model settings: unknown setting 'foo'"),
-    ({"model_settings": [1]}, InputError, "model_settings: expected a dict"),
-    ({"progress": 3}, InputError, "progress: expected a function"),
-    ({"violation_penalty": -1.0}, InputError, "--violation-penalty: expected a number >= 0"),
-    ({"field_of_view": "yes"}, InputError, "field_of_view: expected True or False"),
-    ({"states": []}, InputError, "states: none given"),
-    ({"states": ["exhale", "exhale"]}, InputError, "'exhale' is given twice"),
+@pytest.mark.parametrize("make, error, message", [
+    (lambda: ProblemOptions(alpha=5), SettingsError, "alpha: expected a number in [0, 1]"),
+    (lambda: ProblemOptions(alpha="x"), SettingsError, "alpha: expected a number in [0, 1]"),
+    (lambda: ProblemOptions(weights=(1, 2, 3)), SettingsError, "weights: got 3 values; expected 2"),
+    (lambda: ProblemOptions(weights="ab"), SettingsError, "weights: diaphragm: expected a number >= 0"),
+    (lambda: ProblemOptions(weights={"liver": 1}), SettingsError, "missing diaphragm"),
+    (lambda: ProblemOptions(model_settings={"foo": 1}), SettingsError, "model settings: unknown setting 'foo'"),
+    (lambda: ProblemOptions(model_settings=[1]), InputError, "model_settings: expected a dict"),
+    (lambda: ProblemOptions(violation_penalty=-1.0), SettingsError, "violation_penalty: expected a number >= 0"),
+    (lambda: ProblemOptions(field_of_view="yes"), SettingsError, "field_of_view: expected true or false"),
+    (lambda: FitPlan(states=[]), InputError, "states: none given"),
+    (lambda: FitPlan(budget=0), InputError, "--budget: expected a whole number >= 1"),
+    (lambda: dict(progress=3), InputError, "progress: expected a function"),
+    (lambda: dict(plan=FitPlan(states=["exhale", "exhale"])), InputError, "'exhale' is given twice"),
+    (lambda: dict(problem={"alpha": 0.5}), InputError, "problem: expected a respfit.problem.ProblemOptions"),
+    (lambda: dict(plan=30), InputError, "plan: expected a respfit.fit.FitPlan"),
+    (lambda: dict(if_exists="maybe"), InputError, "if_exists: got 'maybe'; expected one of fail, resume, replace"),
+    (lambda: dict(optimizer="nelder-mead", problem=ProblemOptions(weights={"diaphragm": 1, "liver": 1}),
+                  plan=FitPlan(fair_reference=__file__)), InputError, "weights and fair_reference: give one"),
 ])
-def test_a_refused_fit_writes_nothing(toy_bundle, tmp_path, kwargs, error, message):
+def test_a_refused_fit_writes_nothing(toy_bundle, tmp_path, make, error, message):
     # a refusal once left a checkpoint folder behind, so the corrected call was refused too
     out = tmp_path / "fit.json"
-    with pytest.raises(error, match=message):
-        fit(toy_bundle.path, output=out, budget=50, **kwargs)
+    with pytest.raises(error, match=re.escape(message)):
+        fit(toy_bundle.path, output=out, **make())
     assert not list(tmp_path.iterdir())
 
 
@@ -282,7 +291,7 @@ def test_a_bundle_without_ribs_is_refused_before_any_checkpoint(toy_pair, tmp_pa
     out = tmp_path / "fits"
     out.mkdir()
     with pytest.raises(BundleError, match="no 'ribs' surface"):
-        fit(bundle.path, output=out / "r.json", budget=40, workers=1)
+        fit(bundle.path, output=out / "r.json", plan=FitPlan(budget=40), workers=1)
     assert not list(out.iterdir())
 
 
@@ -319,8 +328,8 @@ def test_a_fit_with_smooth_membership_records_and_rebuilds_it(toy_bundle, tmp_pa
     from respfit.problem import build_problem
 
     out = tmp_path / "smooth.json"
-    result = fit(toy_bundle.path, optimizer="random-search", budget=20, seed=1, output=out, workers=1,
-                 model_settings={"membership": "smooth"})
+    result = fit(toy_bundle.path, output=out, optimizer="random-search", plan=FitPlan(budget=20, seed=1),
+                 problem=ProblemOptions(model_settings={"membership": "smooth"}), workers=1)
     spec = result["runs"][0]["problem"]
     assert spec["model_settings"] == {"membership": "smooth"}
     problem = build_problem(spec)
@@ -353,8 +362,8 @@ def test_a_third_objective_needs_no_change_above_the_model(toy_bundle, tmp_path,
             return {**super().simulate(params), "ribs": self.anchor.vertices}
 
     monkeypatch.setattr(respiration, "RespirationModel", ThreeOrgans)
-    result = fit(toy_bundle.path, optimizer="basic-ga", budget=40, seed=0, settings=SMALL, output=tmp_path / "3.json",
-                 workers=1)
+    result = fit(toy_bundle.path, output=tmp_path / "3.json", optimizer=get_optimizer("basic-ga", **SMALL),
+                 plan=FitPlan(budget=40, seed=0), workers=1)
     assert result["objectives"] == ["diaphragm", "liver", "ribs"]
     run = result["runs"][0]
     assert set(run["best"]) == set(run["identity"]) == {"diaphragm", "liver", "ribs"}

@@ -543,7 +543,8 @@ def test_a_fit_recovers_the_motion_of_a_model_phantom(tmp_path):
     parameters score 0.77, 0.42: the search does not reach them at this budget);
     displacement error 5.7 and 3.1 mm against true motions of 12.9 and 12.2 mm RMS.
     benchmarks/recovery.py measures it per parameter over seeds."""
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
+    from respfit.optimizers import get_optimizer
     from respfit.model.parameters import DEFAULT_SPACE, INDEX, NAMES
     from respfit.patient import load_patient
     from respfit.prepare import prepare
@@ -552,8 +553,8 @@ def test_a_fit_recovers_the_motion_of_a_model_phantom(tmp_path):
     ph = make_phantom(tmp_path / "ph", case="A", scale=0.5, motion="model")
     x_true = np.array([ph.truth["motion"]["parameters"][n]["value"] for n in NAMES])
     bundle = prepare([ph.paths["inhale"], ph.paths["exhale"]], tmp_path / "bundle", workers=1)
-    res = fit(bundle.path, optimizer="adaptive-ea", budget=3000, seed=0, settings={"population_size": 60},
-              output=tmp_path / "fit.json")
+    res = fit(bundle.path, output=tmp_path / "fit.json", optimizer=get_optimizer("adaptive-ea", population_size=60),
+              plan=FitPlan(budget=3000, seed=0))
     run = res["runs"][0]
     x = np.array(run["best_vector"])
     problem = RespirationProblem(load_patient(bundle.path), "exhale")

@@ -124,11 +124,11 @@ def test_respfit_fit_names_it_and_resumes_it(toy_bundle, tmp_path):
     """`respfit fit --optimizer cma` on the toy bundle: chosen through the registry, given
     the plain weighted sum (it declares no adaptive fitness), its float info() recorded;
     an interrupted fit resumes to the same result."""
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
 
     out = tmp_path / "cma.json"
-    result = fit(toy_bundle.path, optimizer="cma", budget=60, seed=2, settings={"population_size": 6},
-                 output=out, workers=1)
+    result = fit(toy_bundle.path, output=out, optimizer=get_optimizer("cma", population_size=6),
+                 plan=FitPlan(budget=60, seed=2), workers=1)
     assert result["optimizer"]["name"] == "cma" and result["optimizer"]["capabilities"]["adaptive_fitness"] is False
     (run,) = result["runs"]
     assert run["problem"]["scalarization"]["kind"] == "weighted-sum" and run["front"] is None
@@ -149,12 +149,12 @@ def test_respfit_fit_names_it_and_resumes_it(toy_bundle, tmp_path):
     fit_module._Progress.__init__.__defaults__ = (0.0, None)  # a progress line every generation
     try:
         with pytest.raises(KeyboardInterrupt):
-            fit(toy_bundle.path, optimizer="cma", budget=60, seed=2, settings={"population_size": 6}, output=cut,
-                progress=stop_after_three, workers=1)
+            fit(toy_bundle.path, output=cut, optimizer=get_optimizer("cma", population_size=6),
+                plan=FitPlan(budget=60, seed=2), workers=1, progress=stop_after_three)
     finally:
         fit_module._Progress.__init__.__defaults__ = defaults
     assert "sigma" in seen[-1]  # the float info() is in the progress line
-    resumed = fit(toy_bundle.path, optimizer="cma", budget=60, seed=2, settings={"population_size": 6},
-                  output=cut, resume=True, workers=1)
+    resumed = fit(toy_bundle.path, output=cut, optimizer=get_optimizer("cma", population_size=6),
+                  plan=FitPlan(budget=60, seed=2), if_exists="resume", workers=1)
     assert resumed["runs"][0]["best_vector"] == run["best_vector"]
     assert resumed["runs"][0]["history"] == run["history"]

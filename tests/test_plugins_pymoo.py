@@ -81,11 +81,11 @@ def test_kill_and_resume_gives_the_uninterrupted_result(tmp_path):
 def test_respfit_fit_names_it_and_records_front_and_compromise(toy_bundle, tmp_path):
     """`respfit fit --optimizer nsga2` on the toy bundle: the result holds the front and
     the compromise rule, and the best vector is a member of the front."""
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
 
     out = tmp_path / "nsga2.json"
-    result = fit(toy_bundle.path, optimizer="nsga2", budget=60, seed=2, settings={"population_size": 12},
-                 output=out, workers=1)
+    result = fit(toy_bundle.path, output=out, optimizer=get_optimizer("nsga2", population_size=12),
+                 plan=FitPlan(budget=60, seed=2), workers=1)
     assert result["optimizer"]["capabilities"]["multi_objective"] is True
     (run,) = result["runs"]
     assert run["front"] and run["compromise_rule"]

@@ -14,13 +14,13 @@ from respfit.metrics import SurfaceMetric
 from respfit.model.parameters import DEFAULT_SPACE, INDEX, save_params
 from respfit.optimizers.fitness import AdaptiveWeightedSum, WeightedSum
 from respfit.optimizers import get_optimizer_class
-from respfit.problem import (ProblemSpec, RespirationProblem, alpha_weights, build_problem, make_scalarization,
-                             scalarization_spec)
+from respfit.optimizers.scalarization import alpha_weights, make_scalarization, scalarization_spec
+from respfit.problem import ProblemOptions, ProblemSpec, RespirationProblem, build_problem
 
 
 def scalarization_for(name, **kw):
-    return make_scalarization(scalarization_spec(get_optimizer_class(name), ("diaphragm", "liver"), **kw),
-                              ("diaphragm", "liver"))
+    return make_scalarization(scalarization_spec(get_optimizer_class(name), ("diaphragm", "liver"),
+                                                 alpha_name="diaphragm", **kw), ("diaphragm", "liver"))
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +73,7 @@ def test_spec_round_trips_and_rebuilds_the_same_problem(toy_bundle, problem):
     rebuilt = build_problem(data)
     X = DEFAULT_SPACE.from_unit(np.random.default_rng(3).random((3, 15)))
     np.testing.assert_array_equal(rebuilt.evaluate(X), problem.evaluate(X))
-    smooth = RespirationProblem(toy_bundle, "exhale", model_settings={"membership": "smooth"},
+    smooth = RespirationProblem(toy_bundle, "exhale", options=ProblemOptions(model_settings={"membership": "smooth"}),
                                 scalarization={"kind": "weighted-sum", "weights": {"diaphragm": 0.5, "liver": 0.5}})
     back = build_problem(smooth.spec.to_dict())
     assert back.model.settings.membership == "smooth" and list(back.scalarization.weights) == [0.5, 0.5]
@@ -123,7 +123,8 @@ def test_fairness_rules_choose_the_fitness():
     assert list(by_name.weights) == [0.3, 0.7]  # keyed by organ, in the objectives' order
     with pytest.raises(SettingsError, match="missing liver"):
         scalarization_for("powell", weights={"diaphragm": 1.0})
-    assert alpha_weights(0.4, ("diaphragm", "liver", "kidney")) == {"diaphragm": 0.4, "liver": 0.3, "kidney": 0.3}
+    assert alpha_weights(0.4, ("diaphragm", "liver", "kidney"), "diaphragm") == {"diaphragm": 0.4, "liver": 0.3,
+                                                                                "kidney": 0.3}
 
 
 def test_the_scalarization_follows_the_declared_capability_not_the_name():
@@ -133,9 +134,9 @@ def test_the_scalarization_follows_the_declared_capability_not_the_name():
         name = "my-adaptive"
         adaptive_fitness = True
 
-    spec = scalarization_spec(Adaptive, ("diaphragm", "liver"))
+    spec = ProblemOptions().scalarization(Adaptive)
     assert spec["kind"] == "adaptive" and spec["base_weights"] == {"diaphragm": 0.33, "liver": 1 - 0.33}
-    assert scalarization_spec(BasicGA, ("diaphragm", "liver"))["kind"] == "weighted-sum"
+    assert ProblemOptions().scalarization(BasicGA)["kind"] == "weighted-sum"
 
 
 def test_evaluate_command_writes_error_maps(toy_bundle, tmp_path, monkeypatch, capsys):
@@ -188,7 +189,7 @@ def test_a_violation_penalty_adds_each_organs_link_violation(toy_bundle, problem
         for limit in ("compression", "stretch", "shear"):
             p[INDEX[f"{organ}_{limit}"]] = 0.0
     plain = problem.errors(p)
-    penalised = RespirationProblem(toy_bundle, "exhale", violation_penalty=0.5)
+    penalised = RespirationProblem(toy_bundle, "exhale", options=ProblemOptions(violation_penalty=0.5))
     residuals = link_residuals(penalised.model, p)
     rms = [float(np.sqrt(np.mean(residuals[o] ** 2))) for o in ("diaphragm", "liver")]
     np.testing.assert_allclose(penalised.errors(p), plain + 0.5 * np.array(rms), rtol=1e-12)
@@ -201,7 +202,7 @@ def test_a_violation_penalty_adds_each_organs_link_violation(toy_bundle, problem
     assert d["rms_violation_mm"] == pytest.approx(max(rms)) and d["max_violation_mm"] >= max(rms)
     assert 0 <= d["violated_fraction"] <= 1 and d["links"] == len(residuals[worst])
     with pytest.raises(SettingsError, match="violation_penalty"):
-        RespirationProblem(toy_bundle, "exhale", violation_penalty=-1)
+        ProblemOptions(violation_penalty=-1)
     for bad in (float("inf"), -0.5, True, "1"):  # one rule for the spec read back from a result, too
         with pytest.raises(InputError, match="violation_penalty: expected a number >= 0"):
             ProblemSpec.from_dict({**penalised.spec.to_dict(), "violation_penalty": bad})

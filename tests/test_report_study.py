@@ -207,7 +207,8 @@ def test_bad_study_folders_are_named_in_the_error(tmp_path, edit, message):
 def test_a_study_of_real_fits_gets_its_maps_from_the_rebuilt_problems(toy_bundle, tmp_path):
     import json
 
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
+    from respfit.optimizers import get_optimizer
 
     folder = tmp_path / "toy-study"
     (folder / "runs").mkdir(parents=True)
@@ -217,8 +218,9 @@ def test_a_study_of_real_fits_gets_its_maps_from_the_rebuilt_problems(toy_bundle
                                                ("nelder-mead", (0,), 16, {})):
         for seed in seeds:
             run_id = f"toy-exhale-{optimizer}-{seed}"
-            res = fit(toy_bundle.path, optimizer=optimizer, budget=budget, seed=seed, settings=settings, workers=1,
-                      output=folder / "runs" / f"{run_id}.json")
+            res = fit(toy_bundle.path, output=folder / "runs" / f"{run_id}.json",
+                      optimizer=get_optimizer(optimizer, **settings), plan=FitPlan(budget=budget, seed=seed),
+                      workers=1)
             (r,) = res["runs"]
             organs = res["objectives"]
             row = [run_id, "toy", r["state"], optimizer, seed, r["evaluations"], r["wall_time_s"], r["stop_reason"]]

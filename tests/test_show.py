@@ -124,11 +124,14 @@ def test_summary_states_the_fitness_of_the_run():
 @pytest.fixture(scope="module")
 def smooth_fit(toy_bundle, tmp_path_factory):
     """Two adaptive-ea runs with the smooth membership model (not the default)."""
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
+    from respfit.optimizers import get_optimizer
+    from respfit.problem import ProblemOptions
 
     out = tmp_path_factory.mktemp("show") / "smooth.json"
-    fit(toy_bundle.path, optimizer="adaptive-ea", budget=48, seed=1, runs=2, settings={"population_size": 16},
-        model_settings={"membership": "smooth"}, workers=1, output=out)
+    fit(toy_bundle.path, output=out, optimizer=get_optimizer("adaptive-ea", population_size=16),
+        plan=FitPlan(budget=48, seed=1, runs=2), problem=ProblemOptions(model_settings={"membership": "smooth"}),
+        workers=1)
     return out
 
 
@@ -177,7 +180,8 @@ def test_show_draws_a_front_with_other_optimisers_best_points(smooth_fit, toy_bu
     import json
 
     from respfit.cli import main
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
+    from respfit.problem import ProblemOptions
 
     result = json.loads(smooth_fit.read_text(encoding="utf-8"))
     runs = result["runs"]
@@ -188,8 +192,8 @@ def test_show_draws_a_front_with_other_optimisers_best_points(smooth_fit, toy_bu
     mo = tmp_path / "mo.json"
     mo.write_text(json.dumps(result))
     nm = tmp_path / "nm.json"
-    fit(toy_bundle.path, optimizer="nelder-mead", budget=20, model_settings={"membership": "smooth"}, workers=1,
-        output=nm)
+    fit(toy_bundle.path, output=nm, optimizer="nelder-mead", plan=FitPlan(budget=20),
+        problem=ProblemOptions(model_settings={"membership": "smooth"}), workers=1)
     out = tmp_path / "report"
     assert main(["show", str(mo), "--compare", str(nm), "-o", str(out), "-q"]) == 0
     data = (out / "exhale" / "pareto.png").read_bytes()

@@ -21,6 +21,53 @@ def add_bundle_argument(parser: argparse.ArgumentParser) -> None:
                         help="patient bundle (default: ./respfit-bundle, or the only bundle in this folder)")
 
 
+def add_problem_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of :class:`respfit.problem.ProblemOptions`, one per field (each None
+    unless given, so that ``--resume`` can tell what was typed)."""
+    from ..optimizers.fitness import AdaptiveWeightedSum
+    from ..quadrature import RULES
+
+    g = parser.add_argument_group("the problem (respfit.problem.ProblemOptions)")
+    g.add_argument("--alpha", type=float, default=None, metavar="A",
+                   help="the diaphragm's weight in the fitness alpha E_d + (1 - alpha) E_l (default 0.33, the "
+                        "source's; for adaptive-ea the initial weight)")
+    g.add_argument("--adaptive-weighting", choices=AdaptiveWeightedSum.RULES, default=None,
+                   help="adaptive-ea's fitness weights from the previous best's errors: the source's "
+                        "w = alpha / E* (default) or w = alpha * E* (the lagging organ weighs more)")
+    g.add_argument("--membership", choices=("hard", "smooth"), default=None,
+                   help="model's tendon / rib / attachment sets: the source's hard sets (default) or smooth ramps")
+    g.add_argument("--ranges", metavar="FILE", default=None,
+                   help="TOML/JSON parameter range overrides ({name: [low, high]}) for the search")
+    g.add_argument("--metric-rule", choices=tuple(RULES), default=None,
+                   help="quadrature rule of E_RMS over each triangle (default midpoints)")
+    g.add_argument("--no-field-of-view", dest="field_of_view", action="store_false", default=None,
+                   help="compare the whole simulated surface even where the target organ is cut by its image's "
+                        "border (by default that part is left out of E_RMS)")
+    g.add_argument("--violation-penalty", type=float, default=None, metavar="L",
+                   help="add L times each organ's RMS link violation (mm) to its E_RMS, so the fit prefers "
+                        "shapes the model's material limits allow (default 0: the source's plain E_RMS)")
+
+
+def given_problem_options(args) -> dict:
+    """The :class:`respfit.problem.ProblemOptions` fields the user typed (see
+    :func:`add_problem_arguments`), by field name."""
+    given = {"alpha": args.alpha, "adaptive_rule": args.adaptive_weighting, "metric_rule": args.metric_rule,
+             "field_of_view": args.field_of_view, "violation_penalty": args.violation_penalty,
+             "model_settings": None if args.membership is None else {"membership": args.membership}}
+    if args.ranges is not None:
+        from ..model.parameters import ParameterSpace
+
+        given["ranges"] = ParameterSpace.from_file(args.ranges).overrides()
+    return {k: v for k, v in given.items() if v is not None}
+
+
+def problem_options(args):
+    """The :class:`respfit.problem.ProblemOptions` of the typed flags (defaults elsewhere)."""
+    from ..problem import ProblemOptions
+
+    return ProblemOptions.from_mapping(given_problem_options(args), source="options")
+
+
 def open_bundle(args):
     """Load the bundle named by ``args.bundle``, or find it (and say which one)."""
     from ..patient import find_bundle, load_patient

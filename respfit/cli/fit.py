@@ -7,7 +7,8 @@ import argparse
 from pathlib import Path
 
 from .._workers import usable_cores
-from ._common import add_bundle_argument, open_bundle, parse_settings, say
+from ._common import (add_bundle_argument, add_problem_arguments, given_problem_options, open_bundle, parse_settings,
+                      problem_options, say)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -38,17 +39,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--weights-from", metavar="FIT.json", default=None,
                    help="the comparison's fairness rules (docs/method.md section 7): the weights an adaptive "
                         "result evolved on each state, and for random-search the evaluations it used")
-    p.add_argument("--adaptive-weighting", choices=("inverse", "proportional"), default=None,
-                   help="adaptive-ea's fitness weights from the previous best's errors: the source's "
-                        "w = alpha / E* (default) or w = alpha * E* (the lagging organ weighs more)")
-    p.add_argument("--membership", choices=("hard", "smooth"), default=None,
-                   help="model's tendon / rib / attachment sets: the source's hard sets (default) or smooth ramps")
-    p.add_argument("--violation-penalty", type=float, default=None, metavar="L",
-                   help="add L times each organ's RMS link violation (mm) to its E_RMS, so the fit prefers "
-                        "shapes the model's material limits allow (default 0: the source's plain E_RMS)")
-    p.add_argument("--no-field-of-view", dest="field_of_view", action="store_false", default=None,
-                   help="compare the whole simulated surface even where the target organ is cut by its image's "
-                        "border (by default that part is left out of E_RMS)")
+    add_problem_arguments(p)
     p.add_argument("-o", "--output", metavar="FIT.json", default=None,
                    help="result file (default: fit-<optimizer>.json here)")
     p.add_argument("--csv", metavar="FILE", default=None, help="also write one summary row per run")
@@ -58,12 +49,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _given_options(args) -> dict:
-    """The fit options the user typed (None where an option was left out)."""
-    model = None if args.membership is None else {"membership": args.membership}
-    return {"optimizer": args.optimizer, "seed": args.seed, "runs": args.runs, "budget": args.budget,
-            "model_settings": model, "adaptive_rule": args.adaptive_weighting, "field_of_view": args.field_of_view,
-            "violation_penalty": args.violation_penalty,
-            "fair_reference": None if args.weights_from is None else str(Path(args.weights_from).resolve())}
+    """The fit options the user typed (the problem's, the plan's and the optimiser),
+    by the names :func:`respfit.fit.resume_fit` takes."""
+    given = {"optimizer": args.optimizer, "seed": args.seed, "runs": args.runs, "budget": args.budget,
+             "fair_reference": None if args.weights_from is None else str(Path(args.weights_from).resolve())}
+    return {**{k: v for k, v in given.items() if v is not None}, **given_problem_options(args)}
 
 
 def run(args) -> int:
@@ -118,7 +108,7 @@ def _resume(args, output: Path, workers: int) -> dict:
     from ..checkpoints import read_header
     from ..fit import resume_fit
 
-    given = {k: v for k, v in _given_options(args).items() if v is not None}
+    given = _given_options(args)
     _check_csv(args, output, [])
     read_header(output)  # refuses a finished or never-started fit before saying anything
     say(f"continuing {output} with the options it was started with")
@@ -126,17 +116,16 @@ def _resume(args, output: Path, workers: int) -> dict:
 
 
 def _fit(args, output: Path, workers: int) -> dict:
-    from ..fit import DEFAULT_BUDGET, fit
+    from ..fit import DEFAULT_BUDGET, FitPlan, fit
+    from ..optimizers import get_optimizer
 
+    problem = problem_options(args)
     patient = open_bundle(args)
     optimizer = args.optimizer or "adaptive-ea"
     settings = parse_settings(optimizer, args.settings)
-    states = None if args.state in (None, "all") else patient.check_target_state(args.state)
+    states = None if args.state in (None, "all") else (patient.check_target_state(args.state),)
     _check_csv(args, output, [patient.path] + ([args.weights_from] if args.weights_from else []))
-    return fit(patient.path, optimizer=optimizer, states=states, runs=1 if args.runs is None else args.runs,
-               seed=0 if args.seed is None else args.seed,
-               budget=DEFAULT_BUDGET if args.budget is None else args.budget, workers=workers, settings=settings,
-               fair_reference=args.weights_from, output=output, resume=args.resume, force=args.force,
-               model_settings={"membership": args.membership or "hard"},
-               adaptive_rule=args.adaptive_weighting or "inverse", field_of_view=args.field_of_view is not False,
-               violation_penalty=0.0 if args.violation_penalty is None else args.violation_penalty)
+    plan = FitPlan(states=states, runs=1 if args.runs is None else args.runs, seed=0 if args.seed is None else args.seed,
+                   budget=DEFAULT_BUDGET if args.budget is None else args.budget, fair_reference=args.weights_from)
+    return fit(patient.path, output=output, problem=problem, optimizer=get_optimizer(optimizer, **settings), plan=plan,
+               if_exists="resume" if args.resume else "replace" if args.force else "fail", workers=workers)

@@ -664,6 +664,24 @@ def _residual_numba(x, links, directions, lo, hi, rad, hard, eps2):
     return np.sqrt(worst), np.sqrt(worst_hard), count
 
 
+def link_corrections(d, u, lo, hi, rad):
+    """Vectorised :func:`_correction`, in numpy: for link offsets ``d`` (m, 3), rest
+    directions ``u`` (m, 3) and limits ``lo, hi, rad`` (m,) mm, the corrections (m, 3)
+    onto each allowed region and the squared violations (m,) mm^2."""
+    a = np.einsum("ij,ij->i", d, u)
+    perp = d - a[:, None] * u
+    p2 = np.einsum("ij,ij->i", perp, perp)
+    da = np.clip(a, lo, hi) - a
+    over = p2 > rad * rad
+    f = np.zeros_like(p2)
+    p = np.sqrt(p2[over])
+    f[over] = rad[over] / p - 1.0
+    v2 = da * da
+    v2[over] += (p - rad[over]) ** 2
+    c = da[:, None] * u + f[:, None] * perp
+    return c, v2
+
+
 # --------------------------------------------------------------------------- API
 
 

@@ -209,9 +209,12 @@ class ParameterSpace:
         """``{name: (lower, upper)}`` for all 15 parameters."""
         return {n: (float(lo), float(hi)) for n, lo, hi in zip(NAMES, self.lower, self.upper)}
 
+    def overrides(self) -> dict[str, tuple[float, float]]:
+        """The ranges that differ from the defaults, ``{name: (lower, upper)}``."""
+        return {n: r for n, r in self.ranges().items() if r != (_BY_NAME[n].lower, _BY_NAME[n].upper)}
+
     def __repr__(self) -> str:
-        changed = {n: r for n, r in self.ranges().items() if r != (_BY_NAME[n].lower, _BY_NAME[n].upper)}
-        return f"ParameterSpace({changed or 'default ranges'})"
+        return f"ParameterSpace({self.overrides() or 'default ranges'})"
 
     def __eq__(self, other) -> bool:
         return isinstance(other, ParameterSpace) and np.array_equal(self.bounds, other.bounds)

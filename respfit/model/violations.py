@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import InputError
 from .._validation import number
 from . import chainmail as cm
-from .parameters import INDEX, N_PARAMETERS
+from .parameters import INDEX, N_PARAMETERS, limit_names
 
 __all__ = ["DEFAULT_TOLERANCE_MM", "link_residuals", "link_violations", "rms_mm"]
 
@@ -45,10 +45,9 @@ def link_residuals(model, params, simulation=None) -> dict[str, np.ndarray]:
         if x.shape != graph.rest.shape:
             raise InputError(f"link_residuals: {organ} simulation has nodes of shape {x.shape}, the model "
                              f"{graph.rest.shape}; give the simulation of this model")
-        lo, hi, rad = cm.link_limits(graph, p[INDEX[f"{organ}_compression"]], p[INDEX[f"{organ}_stretch"]],
-                                     p[INDEX[f"{organ}_shear"]])
+        lo, hi, rad = cm.link_limits(graph, *(p[INDEX[name]] for name in limit_names(organ)))
         d = x[graph.links[:, 1]] - x[graph.links[:, 0]]
-        _, v2 = cm._correction_np(d, graph.directions, lo, hi, rad)
+        _, v2 = cm.link_corrections(d, graph.directions, lo, hi, rad)
         out[organ] = np.sqrt(v2)
     return out
 

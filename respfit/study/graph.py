@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..problem import ProblemOptions
 from .spec import MethodSpec, PatientSpec, StudySpec
 
 __all__ = ["RunTask", "run_terms", "paired_seed", "plan_runs", "run_id"]
@@ -28,8 +29,9 @@ def run_id(patient: str, state: str, optimizer: str, seed: int) -> str:
 class RunTask:
     """One seeded fit of one target state (everything a worker needs; picklable).
 
-    bundle : the patient bundle folder (absolute). reference : the run_id whose
-    record gives this run's evolved weights / evaluation count, or None.
+    bundle : the patient bundle folder (absolute). problem : the study's
+    :class:`respfit.problem.ProblemOptions`. reference : the run_id whose record gives
+    this run's evolved weights / evaluation count, or None.
     """
 
     run_id: str
@@ -39,7 +41,7 @@ class RunTask:
     seed: int
     bundle: Path
     study_dir: Path
-    model: dict
+    problem: ProblemOptions
     reference: str | None = None
 
     @property
@@ -73,7 +75,7 @@ def plan_runs(spec: StudySpec, patient: PatientSpec, states, bundle: Path, study
                     ref = run_id(patient.name, state, ref_opt.label, paired_seed(spec, opt, seed))
                 tasks.append(RunTask(run_id=run_id(patient.name, state, opt.label, seed), patient=patient.name,
                                      state=state, optimizer=opt, seed=seed, bundle=Path(bundle),
-                                     study_dir=Path(study_dir), model=dict(spec.model), reference=ref))
+                                     study_dir=Path(study_dir), problem=spec.problem, reference=ref))
     return tasks
 
 

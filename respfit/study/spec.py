@@ -16,8 +16,11 @@ A study file, with every key (see docs/study.md)::
     pairing = "same-seed"          # or "first-seed"
     enabled = true                 # false: every optimiser its own fitness and budget
 
-    [model]                        # optional: the respiration model's settings
-    membership = "hard"
+    [problem]                      # optional: respfit.problem.ProblemOptions, e.g.
+    alpha = 0.33                   # the diaphragm's weight
+    field_of_view = true
+    violation_penalty = 0.0
+    model_settings = { membership = "hard" }
 
     [[patients]]
     name = "A"                     # optional; default: case / folder name
@@ -70,13 +73,14 @@ from typing import Any
 from .._io import read_user_text
 from .._validation import boolean, did_you_mean, is_whole_number, whole_number
 from ..errors import InputError, RespfitError
+from ..problem import ProblemOptions
 
 __all__ = ["PAIRINGS", "ClusterSpec", "MethodSpec", "PatientSpec", "StudySpec", "load_study"]
 
 PAIRINGS = ("same-seed", "first-seed")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
-_TOP = ("name", "description", "states", "seeds", "budget", "stopping", "fairness", "model", "patients",
+_TOP = ("name", "description", "states", "seeds", "budget", "stopping", "fairness", "problem", "patients",
         "optimizers", "cluster")
 _PATIENT = ("name", "phantom", "bundle", "labels", "label_map", "reference", "states", "prepare")
 _PHANTOM = ("case", "scale", "seed", "label_noise", "phases")
@@ -160,7 +164,7 @@ class StudySpec:
     optimizers: tuple[MethodSpec, ...]
     reference: str | None      # the label of the method whose runs give the fairness terms
     pairing: str
-    model: dict
+    problem: ProblemOptions
     cluster: ClusterSpec
 
     @property
@@ -173,11 +177,19 @@ class StudySpec:
         return next(o for o in self.optimizers if o.label == label)
 
     def to_dict(self) -> dict:
-        """Everything that decides the runs (not the cluster): recorded in study.json."""
+        """Everything that decides the runs (not the cluster): recorded in study.json.
+        The problem options are recorded as ``model`` (its model settings) plus
+        ``problem`` (the other options that differ from their defaults), so a study
+        with default options keeps its digest."""
+        problem = self.problem.to_dict()
+        model = problem.pop("model_settings")
+        defaults = ProblemOptions().to_dict()
+        changed = {k: v for k, v in problem.items() if v != defaults[k]}
         return {"name": self.name, "seeds": list(self.seeds), "budget": self.budget,
                 "patients": [p.to_dict() for p in self.patients],
                 "optimizers": [o.to_dict() for o in self.optimizers],
-                "reference": self.reference, "pairing": self.pairing, "model": self.model}
+                "reference": self.reference, "pairing": self.pairing, "model": model,
+                **({"problem": changed} if changed else {})}
 
     def digest(self) -> str:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
@@ -353,6 +365,17 @@ def _patient(w: _StudyFile, i: int, raw, base: Path, states_default) -> PatientS
                        reference=reference, states=states, prepare=dict(prep))
 
 
+def _problem(w: _StudyFile, table: dict) -> ProblemOptions:
+    """The ``[problem]`` table: :class:`respfit.problem.ProblemOptions`, field by field."""
+    w.unknown("problem", table, ProblemOptions.names())
+    for key, value in table.items():  # name the key whose value is refused
+        try:
+            ProblemOptions(**{key: value})
+        except RespfitError as exc:
+            raise w.error(f"problem.{key}", str(exc)) from None
+    return ProblemOptions(**table)
+
+
 def _optimizer(w: _StudyFile, i: int, raw, budget: int, stopping: dict, fairness: bool) -> tuple[MethodSpec, set]:
     from ..optimizers import get_optimizer_class
     from ..optimizers.base import Setting
@@ -434,14 +457,7 @@ def load_study(path: str | os.PathLike) -> StudySpec:
     budget = _whole(w, "budget", raw["budget"], low=1)
     states = _states(w, "states", raw.get("states", "all"))
     stopping = _table(w, "stopping", raw.get("stopping"))
-    model = _table(w, "model", raw.get("model"))
-    if model:
-        from ..model.respiration import ModelSettings
-
-        try:
-            ModelSettings.from_mapping(model)
-        except RespfitError as exc:
-            raise w.error("model", str(exc)) from None
+    problem = _problem(w, _table(w, "problem", raw.get("problem")))
     patients = tuple(_patient(w, i, p, base, states) for i, p in enumerate(raw["patients"]))
     names = [p.name for p in patients]
     for i, n in enumerate(names):
@@ -489,5 +505,5 @@ def load_study(path: str | os.PathLike) -> StudySpec:
         **{k: _path(w, f"cluster.{k}", cluster[k], base) for k in _CLUSTER[1:] if k in cluster})
     return StudySpec(name=name, source=path.resolve(), description=description, seeds=seeds, budget=budget,
                      patients=patients, optimizers=tuple(optimizers), reference=reference, pairing=pairing,
-                     model=dict(model), cluster=cspec)
+                     problem=problem, cluster=cspec)
 

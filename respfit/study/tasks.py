@@ -141,7 +141,9 @@ def run_fit(task, reference_run: dict | None) -> dict:
     result file; return its RUN record (what a dependent fairness run reads).
 
     ``reference_run``: the RUN record of the reference run, for fairness runs."""
-    from ..fit import checkpoint_dir, fit
+    from dataclasses import replace
+
+    from ..fit import FitPlan, checkpoint_dir, fit
     from .graph import run_terms
 
     done = finished_run(task)
@@ -151,17 +153,21 @@ def run_fit(task, reference_run: dict | None) -> dict:
     task.checkpoints.mkdir(parents=True, exist_ok=True)
     scratch = task.checkpoints / "fit.json"
     if not scratch.is_file():
-        kwargs = {"optimizer": task.optimizer.name, "states": [task.state], "runs": 1, "seed": task.seed,
-                  "budget": budget, "settings": dict(task.optimizer.settings), "weights": weights, "workers": 1,
-                  "output": scratch, "model_settings": dict(task.model) or None, "progress": _quiet}
+        from ..optimizers import get_optimizer
+
+        problem = task.problem if weights is None else replace(task.problem, weights=weights)
+        kwargs = {"output": scratch, "problem": problem,
+                  "optimizer": get_optimizer(task.optimizer.name, **task.optimizer.settings),
+                  "plan": FitPlan(states=(task.state,), runs=1, seed=task.seed, budget=budget),
+                  "workers": 1, "progress": _quiet}
         resume = (checkpoint_dir(scratch) / "header.json").is_file()
         try:
-            fit(task.bundle, resume=resume, force=not resume, **kwargs)
+            fit(task.bundle, if_exists="resume" if resume else "replace", **kwargs)
         except InputError:
             if not resume:
                 raise
             log.warning("%s: its checkpoints do not match; starting it afresh", task.run_id)
-            fit(task.bundle, force=True, **kwargs)
+            fit(task.bundle, if_exists="replace", **kwargs)
     task.output.parent.mkdir(parents=True, exist_ok=True)
     os.replace(scratch, task.output)  # same filesystem: atomic
     shutil.rmtree(task.checkpoints, ignore_errors=True)
