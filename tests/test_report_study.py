@@ -14,7 +14,7 @@ from report_records import sphere, write_study
 from respfit.errors import BundleError, InputError
 from respfit.report import write_study_report
 from respfit.report.figures import bar_figure
-from respfit.report.study import map_run, patient_summary, read_study
+from respfit.report.study import patient_summary, read_study
 
 SEEDS = range(10)
 ODD = "P<2>&"  # a 4D patient whose name must be escaped in HTML and made safe in file names
@@ -134,7 +134,7 @@ def test_4d_patients_are_averaged_over_their_states_and_the_bars_show_it(study):
 def test_the_error_maps_show_the_best_run_of_the_largest_motion(study):
     folder, _ = study
     s = read_study(folder)
-    run = map_run(s, ODD)
+    run = s.map_run(ODD)
     assert run.state == "phase2"  # larger no-motion error
     same_state = [r for r in s.runs if r.patient == ODD and r.state == "phase2"]
     assert run.total_rms_mm() == min(r.total_rms_mm() for r in same_state)

@@ -30,6 +30,9 @@ the header.
 - ``statistics.csv`` (:func:`respfit.report.statistics.study_statistics`: per
   problem), ``statistics_pooled.csv`` (:func:`respfit.report.statistics.pooled_statistics`:
   over all problems, per organ) and ``report.html`` (:mod:`respfit.report.html`).
+
+The figures and tables are the report's sections (:data:`respfit.report.sections.SECTIONS`):
+a new one is one entry there.
 """
 
 from __future__ import annotations
@@ -114,6 +117,14 @@ class Study:
 
     def states(self, patient: str) -> list:
         return list(dict.fromkeys(r.state for r in self.runs if r.patient == patient))
+
+    def map_run(self, patient: str) -> StudyRun:
+        """The run whose error maps stand for ``patient`` (the rule in the module docstring)."""
+        runs = [r for r in self.runs if r.patient == patient]
+        states = list(dict.fromkeys(r.state for r in runs))
+        motion = {s: sum(next(r for r in runs if r.state == s).identity_rms_mm.values()) for s in states}
+        state = max(states, key=lambda s: motion[s])
+        return min((r for r in runs if r.state == state), key=lambda r: (r.total_rms_mm(), r.run_id))
 
     def record(self, run: StudyRun) -> dict:
         """The run file's RUN record (read once), with the file's top level under ``"_result"``."""
@@ -270,15 +281,6 @@ def adaptive_methods(study: Study) -> list:
     return out
 
 
-def map_run(study: Study, patient: str) -> StudyRun:
-    """The run whose error maps stand for ``patient`` (the rule in the module docstring)."""
-    runs = [r for r in study.runs if r.patient == patient]
-    states = list(dict.fromkeys(r.state for r in runs))
-    motion = {s: sum(next(r for r in runs if r.state == s).identity_rms_mm.values()) for s in states}
-    state = max(states, key=lambda s: motion[s])
-    return min((r for r in runs if r.state == state), key=lambda r: (r.total_rms_mm(), r.run_id))
-
-
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", str(text)).strip("_") or "x"
 
@@ -304,6 +306,7 @@ def write_study_report(study_dir: str | os.PathLike, *, maps: bool = True,
     """Write ``figures/``, ``statistics.csv`` and ``report.html`` into the study folder;
     return the path of report.html.
 
+    The figures and tables are those of :data:`respfit.report.sections.SECTIONS`.
     maps : draw the error maps (they rebuild every shown run's problem, which needs
     its bundle). error_maps : ``(run_record, source=...) -> (before, after)`` maps
     (default :func:`respfit.report.run_error_maps`). A patient whose maps cannot be
@@ -312,80 +315,42 @@ def write_study_report(study_dir: str | os.PathLike, *, maps: bool = True,
     Earlier report files are replaced only once the new ones are complete.
     """
     from .. import __version__
-    from .errormaps import before_after_panels, render_error_maps, run_error_maps
-    from .figures import bar_figure, save_figure, sigma_figure, study_convergence_figure
+    from .figures import save_figure
     from .html import study_page
+    from . import sections
+    from .sections import ReportContext
     from .statistics import POOLED_COLUMNS, STATISTICS_COLUMNS, pooled_statistics, study_statistics
 
     study = read_study(study_dir)
     directory = study.directory
-    error_maps = error_maps or run_error_maps
-    organs, patients, methods = study.organs, study.patients, study.methods
+    organs = study.organs
     adaptive = adaptive_methods(study)
-    summary = patient_summary(study)
     values = final_values(study)
-    stats = study_statistics(values, adaptive)
     identity = {(r.patient, r.state, o): r.identity_rms_mm[o] for r in study.runs for o in organs}
-    pooled = pooled_statistics(values, identity, adaptive)
+    ctx = ReportContext(study=study, summary=patient_summary(study), statistics=study_statistics(values, adaptive),
+                        pooled=pooled_statistics(values, identity, adaptive), adaptive=adaptive, maps=maps,
+                        error_maps=error_maps)
+    log.info("report: %d runs of %d patient(s), %d method(s) -> %s", len(study.runs), len(study.patients),
+             len(study.methods), directory)
     names = _Names()
-    notes = []
     with atomic_directory(directory / "figures", force=True, protect=[directory / "runs.csv"]) as tmp:
-        figures = {"bars": [], "convergence": [], "sigma": [], "maps": []}
-        for organ in organs:
-            name = names("bars", organ)
-            save_figure(bar_figure(summary, organ, patients, methods), tmp / name)
-            figures["bars"].append((name, f"{organ}: mean final E_RMS per patient and method (error bars: standard "
-                                          "deviation over seeds; 4D patients averaged over their states); "
-                                          "diamonds: mean evaluations (right axis)"))
-        log.info("report: %d runs of %d patient(s), %d method(s) -> %s", len(study.runs), len(patients),
-                 len(methods), directory)
-        for patient in patients:
-            for state in study.states(patient):
-                runs = [r for r in study.runs if r.patient == patient and r.state == state]
-                curves = {m: [study.record(r) for r in runs if r.optimizer == m] for m in methods}
-                curves = {m: c for m, c in curves.items() if c}
-                for organ in organs:  # the field-of-view rule: the share of the surface left out
-                    left_out = max((rec["best"][organ].get("fov_excluded_fraction") or 0.0
-                                    for c in curves.values() for rec in c), default=0.0)
-                    if left_out > 0:
-                        notes.append(f"{patient} {state}: the target {organ} is cut by its image border; up to "
-                                     f"{100 * left_out:.1f}% of the fitted {organ} surface was left out of E_RMS "
-                                     "(the field-of-view rule)")
-                        log.info("report: %s", notes[-1])
-                identity = runs[0].identity_rms_mm
-                name = names("convergence", patient, state)
-                save_figure(study_convergence_figure(curves, organs, identity, title=f"{patient} {state}"), tmp / name)
-                figures["convergence"].append((name, f"{patient}, {state}"))
-        for patient in patients:  # the mutation spread of the methods that record it
-            runs = [r for r in study.runs if r.patient == patient]
-            fig = sigma_figure({m: [study.record(r) for r in runs if r.optimizer == m] for m in methods},
-                               title=patient)
-            if fig is not None:
-                name = names("sigma", patient)
-                save_figure(fig, tmp / name)
-                figures["sigma"].append((name, f"{patient}: mutation sigma over generations"))
-        if maps:
-            for patient in patients:
-                run = map_run(study, patient)
-                log.info("report: error maps of %s from run %s", patient, run.run_id)
-                try:
-                    before, after = error_maps(study.record(run), source=f"{run.result}")
-                except RespfitError as exc:  # e.g. a missing or changed bundle: the rest of the report stands
-                    notes.append(f"error maps of {patient} not drawn: {exc}")
-                    log.warning("error maps of %s not drawn: %s", patient, exc)
-                    continue
-                name = names("error_maps", patient)
-                vmax = render_error_maps(tmp / name, before_after_panels(before, after, organs), ncols=len(organs),
-                                         title=f"{patient} {run.state}: {run.optimizer} seed {run.seed} "
-                                               f"(run {run.run_id})")
-                figures["maps"].append((name, f"{patient}, state {run.state}, run {run.run_id} ({run.optimizer}, "
-                                              f"seed {run.seed}): blue 0 mm to red {vmax:.1f} mm"))
-        stats_text = _csv_text(STATISTICS_COLUMNS, stats)
-        pooled_text = _csv_text(POOLED_COLUMNS, pooled)
-        page = study_page(
-            name=study.name, date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-            version=__version__, study=study, summary=summary, statistics=stats, pooled=pooled, adaptive=adaptive,
-            figures={k: [("figures/" + n, c) for n, c in v] for k, v in figures.items()}, notes=notes)
+        figures = {}
+        for section in sections.SECTIONS:
+            if section.figures is None:
+                continue
+            drawn = figures.setdefault(section.key, [])
+            for figure in section.figures(ctx):
+                name = names(*figure.name)
+                if callable(figure.figure):  # draws itself; returns the rest of its caption
+                    caption = figure.caption + (figure.figure(tmp / name) or "")
+                else:
+                    save_figure(figure.figure, tmp / name)
+                    caption = figure.caption
+                drawn.append(("figures/" + name, caption))
+        stats_text = _csv_text(STATISTICS_COLUMNS, ctx.statistics)
+        pooled_text = _csv_text(POOLED_COLUMNS, ctx.pooled)
+        page = study_page(name=study.name, date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                          version=__version__, ctx=ctx, figures=figures)
     html, stats_csv, pooled_csv = (directory / name for name in REPORT_FILES)
     atomic_write_text(stats_csv, stats_text)
     atomic_write_text(pooled_csv, pooled_text)
