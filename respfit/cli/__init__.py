@@ -25,7 +25,7 @@ import sys
 from .._version import __version__
 
 #: Subcommand modules, in the order ``respfit --help`` lists them.
-COMMANDS = ("demo", "phantom", "prepare", "simulate", "evaluate", "fit", "study", "show", "optimizers")
+COMMANDS = ("demo", "phantom", "prepare", "simulate", "evaluate", "fit", "study", "show", "export", "optimizers")
 
 
 def _add_common(parser: argparse.ArgumentParser, *, default) -> None:
