@@ -15,7 +15,10 @@ for people, flagging best values within 1% of a parameter range's bound;
   scale for every map of the fit;
 - for multi-objective runs (with a final front), ``<state>/pareto.png``: the front of
   the state's best run, its compromise, and the best points of the results given as
-  ``compare`` (e.g. single-objective optimisers on the same bundle).
+  ``compare`` (e.g. single-objective optimisers on the same bundle);
+- ``index.html``: the summary, the plots and an interactive 3D view, offline from the
+  folder (:mod:`respfit.report.viewer`), with the Dice and HD95 of the fit's export
+  when ``respfit export`` has written them beside the result.
 
 Every map is computed on the problem rebuilt from the run's own ``problem`` spec
 (model settings, parameter ranges, metric rule), so it shows the model that was fitted.
@@ -169,6 +172,7 @@ def show(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, bundle: 
     from .patient import load_patient
     from .report import before_after_panels, render_error_maps, run_error_maps, write_error_map
     from .report.figures import pareto_figure, save_figure
+    from .report.viewer import write_report_index
 
     result = read_result(result_path)
     if not result["runs"]:
@@ -212,9 +216,11 @@ def show(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, bundle: 
                     notes.append(f"--compare: no result given has a run of {state}")
                 save_figure(pareto_figure(r, organs, mine), tmp / state / "pareto.png")
                 written.append(out_dir / state / "pareto.png")
-    text = summary_text(result) + f"\n\nerror maps: blue 0 mm to red {vmax:.1f} mm (no motion and fitted, one scale)"
-    if any(np.isnan(d).any() for pair in maps.values() for m in pair for _, d in m.values()):
-        text += "; grey: left out, beyond the target image's border (the field-of-view rule)"
-    if notes:
-        text += "\n" + "\n".join(notes)
+        text = summary_text(result) + f"\n\nerror maps: blue 0 mm to red {vmax:.1f} mm (no motion and fitted, one scale)"
+        if any(np.isnan(d).any() for pair in maps.values() for m in pair for _, d in m.values()):
+            text += "; grey: left out, beyond the target image's border (the field-of-view rule)"
+        if notes:
+            text += "\n" + "\n".join(notes)
+        written += write_report_index(tmp, out_dir, result=result, result_path=result_path, patient=patient,
+                                      maps=maps, written=written, summary=text)
     return text, written

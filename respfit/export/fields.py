@@ -84,16 +84,18 @@ class StateFields:
 
 
 def state_fields(grid: ImageGeometry, organs, rest: dict, moved: dict, tets: dict, *, band_mm: float,
-                 margin_mm: float = 0.0) -> StateFields:
-    """Forward and backward fields of one state. ``organs``: the order of precedence
-    (mask codes 1, 2, ...); ``rest``, ``moved``: organ -> (N, 3) node positions (world
+                 margin_mm: float = 0.0, codes=None) -> StateFields:
+    """Forward and backward fields of one state. ``organs``: the order of precedence;
+    ``codes``: their mask codes (default 1, 2, ...); ``rest``, ``moved``: organ -> (N, 3) node positions (world
     mm) in the reference and the state; ``tets``: organ -> (T, 4). ``margin_mm``: room
     beyond the band in the rasters' boxes (for :func:`smooth_extension`)."""
     disp = {o: np.asarray(moved[o], dtype=np.float64) - np.asarray(rest[o], dtype=np.float64) for o in organs}
     lo_f, hi_f = box_of(grid, np.concatenate([rest[o] for o in organs]), band_mm + margin_mm)
     lo_b, hi_b = box_of(grid, np.concatenate([moved[o] for o in organs]), band_mm + margin_mm)
-    forward = rasterise(grid, [(rest[o], tets[o], disp[o]) for o in organs], lo=lo_f, hi=hi_f, band_mm=band_mm)
-    backward = rasterise(grid, [(moved[o], tets[o], -disp[o]) for o in organs], lo=lo_b, hi=hi_b, band_mm=band_mm)
+    forward = rasterise(grid, [(rest[o], tets[o], disp[o]) for o in organs], lo=lo_f, hi=hi_f, band_mm=band_mm,
+                        codes=codes)
+    backward = rasterise(grid, [(moved[o], tets[o], -disp[o]) for o in organs], lo=lo_b, hi=hi_b, band_mm=band_mm,
+                         codes=codes)
     return StateFields(grid, forward, backward, float(band_mm))
 
 

@@ -5,7 +5,7 @@ animation, hence pygltflib, which writes the format's objects as they are):
 
 - **scene 0, "organs"**: per organ (liver, diaphragm) a mesh of the prepared
   reference surface, smooth vertex normals, in its organ colour
-  (:data:`ORGAN_COLOURS`, a PBR material, both sides lit);
+  (the organs table's colour, :mod:`respfit.organs`; a PBR material, both sides lit);
 - **scene 1, "error"**: the same meshes coloured per vertex by their distance to the
   segmented surface (``COLOR_0``, blue 0 mm to red at ``error_vmax_mm``; grey where the
   field-of-view rule leaves the surface out), under a white material;
@@ -31,8 +31,6 @@ import os
 
 import numpy as np
 
-#: Organ colours (linear RGB) of the "organs" scene and the browser view.
-ORGAN_COLOURS = {"liver": (0.55, 0.16, 0.12), "diaphragm": (0.85, 0.55, 0.45)}
 #: Length of one breathing cycle in the animation, seconds.
 CYCLE_SECONDS = 4.0
 #: LPS mm -> glTF metres, +Y up (column-major, as glTF stores a node's matrix).
@@ -94,6 +92,7 @@ def write_glb(path: str | os.PathLike, motion, keyframes: np.ndarray, weights: n
     import pygltflib as g
 
     from .._io import atomic_write_bytes
+    from ..organs import organ as row
 
     gltf = g.GLTF2(asset=g.Asset(version="2.0", generator="respfit"), scene=0)
     blob = _Blob(gltf)
@@ -101,7 +100,7 @@ def write_glb(path: str | os.PathLike, motion, keyframes: np.ndarray, weights: n
     gltf.materials.append(g.Material(name="error colours", doubleSided=True, pbrMetallicRoughness=g.PbrMetallicRoughness(
         baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0, roughnessFactor=0.7)))
     for organ in motion.organs:
-        rgb = ORGAN_COLOURS.get(organ, (0.7, 0.7, 0.7))
+        rgb = [float(v) for v in srgb_to_linear(np.asarray([row(organ).colour]))[0]]
         gltf.materials.append(g.Material(name=organ, doubleSided=True, pbrMetallicRoughness=g.PbrMetallicRoughness(
             baseColorFactor=[*rgb, 1.0], metallicFactor=0.0, roughnessFactor=0.6)))
     organ_nodes, error_nodes = [], []

@@ -64,6 +64,7 @@ def state_masks(patient, state: str, organs, *, checked: dict | None = None) -> 
     from ..imaging import extract_phase, read_file
     from ..labelmaps import LabelMap
     from ..meshing.diaphragm import derive_diaphragm
+    from ..organs import organ as row
 
     import SimpleITK as sitk
 
@@ -94,11 +95,12 @@ def state_masks(patient, state: str, organs, *, checked: dict | None = None) -> 
     for organ in organs:
         values = label_map.values(organ)
         mask = np.isin(labels, values) if values else np.zeros(labels.shape, dtype=bool)
-        if organ == "diaphragm" and not mask.any():
-            lung = np.isin(labels, label_map.values("lung_bases"))
-            abdomen = np.isin(labels, label_map.values("liver") + label_map.values("abdomen"))
+        derived = row(organ).derived_between
+        if derived and not mask.any():  # not labelled: derived as prepare derives it
+            above = np.isin(labels, [v for o in derived[0] for v in label_map.values(o)])
+            below = np.isin(labels, [v for o in derived[1] for v in label_map.values(o)])
             try:
-                mask = derive_diaphragm(lung, abdomen, spacing_zyx,
+                mask = derive_diaphragm(above, below, spacing_zyx,
                                         thickness_mm=float(settings.get("diaphragm_thickness_mm", 5.0)),
                                         max_gap_mm=float(settings.get("diaphragm_max_gap_mm", 15.0)))
             except InputError as exc:

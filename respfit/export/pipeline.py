@@ -19,9 +19,16 @@ log = logging.getLogger("respfit.export")
 
 FORMAT = "respfit-export/1"
 SUMMARY = "export.json"
-#: Mask codes of model_mask.nii.gz / state_mask.nii.gz: respfit's label values inside
-#: the organs' tetrahedra (first listed wins where both hold a voxel), 255 the band.
-MASK_CODES = {"liver": 1, "diaphragm": 2}
+#: Where tetrahedra of several organs hold a voxel, the first of these wins.
+PRECEDENCE = ("liver", "diaphragm")
+
+
+def mask_code(organ: str) -> int:
+    """The code of ``organ`` in model_mask.nii.gz / state_mask.nii.gz: its respfit
+    label value (the band is 255)."""
+    from ..organs import organ as row
+
+    return int(row(organ).respfit_labels[0])
 EXTENSIONS = ("none", "smooth")
 
 
@@ -81,7 +88,8 @@ def _compute_fields(motion, grid, organs, nodes, band, options):
     from .fields import EXTENSION_REACH, smooth_extension, state_fields
 
     margin = EXTENSION_REACH * options.extend_sigma_mm if options.extend == "smooth" else 0.0
-    fields = state_fields(grid, organs, motion.rest_nodes, nodes, motion.tets, band_mm=band, margin_mm=margin)
+    fields = state_fields(grid, organs, motion.rest_nodes, nodes, motion.tets, band_mm=band, margin_mm=margin,
+                          codes=[mask_code(o) for o in organs])
     if options.extend == "smooth":
         smooth_extension(grid, fields.forward, options.extend_sigma_mm)
         smooth_extension(grid, fields.backward, options.extend_sigma_mm)
@@ -154,7 +162,7 @@ def export(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, option
     motion = fitted_motion(result_path, states=options.states, bundle=bundle)
     patient = motion.patient
     check_new_output(out_dir, force=force, protect=[result_path, patient.path])
-    organs = tuple(o for o in MASK_CODES if o in motion.organs) + tuple(o for o in motion.organs if o not in MASK_CODES)
+    organs = tuple(o for o in PRECEDENCE if o in motion.organs) + tuple(o for o in motion.organs if o not in PRECEDENCE)
     grid = output_grid(patient.geometry, options.spacing)
     outside = motion.outside_mm()
     band = default_band_mm(grid, outside) if options.band_mm is None else float(options.band_mm)
@@ -168,7 +176,7 @@ def export(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, option
         "grid": grid.to_json(), "reference_grid": patient.geometry.to_json(),
         "frame": "world LPS mm, as SimpleITK reports the reference image",
         "band_mm": band, "surfaces_outside_tetrahedra_mm": outside,
-        "mask_codes": {**MASK_CODES, "band": 255}, "extension": options.extend,
+        "mask_codes": {**{o: mask_code(o) for o in organs}, "band": 255}, "extension": options.extend,
         "extension_sigma_mm": options.extend_sigma_mm if options.extend == "smooth" else None,
         "cycle": [{"state": patient.reference, "t": 0.0}] + [{"state": s.state, "t": s.time} for s in motion.states],
         "states": {},

@@ -30,10 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._numba import kernel
+from .._jit import kernel
 
-#: Mask codes in the ``code`` array: 0 outside the model, ``1 + mesh number`` inside a
-#: mesh's tetrahedra, :data:`BAND` in the band around them.
+#: Mask codes in the ``code`` array: 0 outside the model, the mesh's code inside its
+#: tetrahedra, :data:`BAND` in the band around them.
 BAND = 255
 _INSIDE_EPS = 1e-9
 
@@ -139,7 +139,7 @@ def _rasterise_mesh(points, tets, values, code_value, origin, m, m_inv, lo, hi, 
 class Raster:
     """What :func:`rasterise` returns, on the box ``lo <= (i, j, k) < hi`` of its grid:
     ``values`` (nk, nj, ni, C) float32 (0 where no tetrahedron reaches), ``code``
-    (nk, nj, ni) uint8 (0 outside, ``1 + mesh number`` inside, :data:`BAND`),
+    (nk, nj, ni) uint8 (0 outside, the mesh's code inside, :data:`BAND`),
     ``distance_mm`` (nk, nj, ni) float32 (0 inside, the band distance, inf outside)."""
 
     lo: tuple[int, int, int]
@@ -149,10 +149,14 @@ class Raster:
     distance_mm: np.ndarray
 
 
-def rasterise(grid, meshes, *, lo, hi, band_mm: float = 0.0) -> Raster:
+def rasterise(grid, meshes, *, lo, hi, band_mm: float = 0.0, codes=None) -> Raster:
     """Rasterise ``meshes`` (a sequence of ``(points (N, 3) world mm, tets (T, 4),
     values (N, C))``) on the box ``[lo, hi)`` (index (i, j, k)) of ``grid``
-    (:class:`respfit.imaging.ImageGeometry`); see the module docstring."""
+    (:class:`respfit.imaging.ImageGeometry`); see the module docstring. ``codes``: the
+    mask code of each mesh (1 to 254; default 1, 2, ...)."""
+    codes = list(range(1, len(meshes) + 1)) if codes is None else [int(c) for c in codes]
+    if len(codes) != len(meshes) or not all(0 < c < BAND for c in codes):
+        raise ValueError(f"rasterise: expected one code in 1..{BAND - 1} per mesh, got {codes}")
     lo = np.asarray(lo, dtype=np.int64)
     hi = np.asarray(hi, dtype=np.int64)
     shape = tuple(int(v) for v in (hi - lo)[::-1])
@@ -166,6 +170,6 @@ def rasterise(grid, meshes, *, lo, hi, band_mm: float = 0.0) -> Raster:
     band_index = np.full(3, float(band_mm)) / np.asarray(grid.spacing, dtype=np.float64)
     for number, (points, tets, vals) in enumerate(meshes):
         _rasterise_mesh(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(tets, dtype=np.int64),
-                        np.ascontiguousarray(vals, dtype=np.float64), np.uint8(1 + number), origin, m, m_inv,
+                        np.ascontiguousarray(vals, dtype=np.float64), np.uint8(codes[number]), origin, m, m_inv,
                         lo, hi, band_index, float(band_mm), values, dist, code)
     return Raster(tuple(int(v) for v in lo), tuple(int(v) for v in hi), values, code, dist)

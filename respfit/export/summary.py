@@ -59,3 +59,27 @@ def summary_text(summary: dict) -> str:
                   f"{_size(summary['total_bytes'])} in all; {summary['time_s']:.1f} s, peak memory "
                   f"{summary['peak_memory_gib']:.2f} GiB"]
     return "\n".join(lines)
+
+
+def find_summary(result_path) -> tuple[dict | None, str]:
+    """The export summary of the fit ``result_path`` at its default place
+    (``<FIT>-export/export.json`` beside it) if it is this result's (same sha256), and a
+    note saying where it was found, or how to make it."""
+    import json
+    from pathlib import Path
+
+    from ..patient import file_sha256
+
+    result_path = Path(result_path)
+    folder = result_path.with_name(result_path.stem + "-export")
+    path = folder / "export.json"
+    how = f"run 'respfit export {result_path}' (it writes {folder}/), then 'respfit show' again"
+    if not path.is_file():
+        return None, f"Dice and HD95 of the warped labels: not computed yet; {how}"
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None, f"Dice and HD95: {path} cannot be read; {how}"
+    if summary.get("result_sha256") != file_sha256(result_path):
+        return None, f"Dice and HD95: {path} is of another version of {result_path.name}; {how}"
+    return summary, f"Dice and HD95 from {path}"
