@@ -144,7 +144,8 @@ def test_show_writes_summary_plot_and_maps_of_the_fitted_model(smooth_fit, tmp_p
     assert main(["show", str(smooth_fit), "-o", str(out)]) == 0
     text = capsys.readouterr().out
     assert "exhale run 2 (seed 2)" in text and "membership=smooth" in text and "no motion" in text
-    assert text.rstrip().endswith(f"wrote {out / 'exhale' / 'error_maps.png'}")
+    assert f"wrote {out / 'exhale' / 'error_maps.png'}" in text
+    assert text.rstrip().endswith(f"wrote {out / 'index.html'}")
     for name in ("convergence.png", "exhale/error_maps.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000, name
