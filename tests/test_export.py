@@ -40,7 +40,7 @@ def exported(phantom_fit):
 def test_streamed_nifti_is_what_simpleitk_reads_and_writes(tmp_path):
     direction = (0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0)  # oblique axes: the affine is exercised
     grid = ImageGeometry((9, 7, 6), (1.5, 2.0, 3.0), (10.0, -20.0, 30.0), direction)
-    box = np.random.default_rng(0).normal(size=(3, 2, 4, 3)).astype(np.float32)
+    box = np.random.default_rng(0).normal(size=(3, 3, 2, 4)).astype(np.float32)  # components first
     write_boxed(tmp_path / "f.nii.gz", grid, (2, 1, 1), box)
     image = sitk.ReadImage(str(tmp_path / "f.nii.gz"))
     assert image.GetNumberOfComponentsPerPixel() == 3
@@ -48,7 +48,7 @@ def test_streamed_nifti_is_what_simpleitk_reads_and_writes(tmp_path):
     assert np.allclose(image.GetSpacing(), grid.spacing) and np.allclose(image.GetOrigin(), grid.origin)
     assert np.allclose(image.GetDirection(), direction, atol=1e-6)
     full = np.zeros((6, 7, 9, 3), np.float32)
-    full[1:4, 1:3, 2:6] = box
+    full[1:4, 1:3, 2:6] = np.moveaxis(box, 0, -1)
     assert np.array_equal(sitk.GetArrayFromImage(image), full)
     # the components as SimpleITK itself writes and reads a vector image (LPS, unchanged)
     ref = sitk.GetImageFromArray(full, isVector=True)

@@ -73,7 +73,7 @@ def default_band_mm(grid: ImageGeometry, outside_mm: float) -> float:
 @dataclass(frozen=True)
 class StateFields:
     """The fields of one state on ``grid``: ``forward`` and ``backward`` rasters
-    (:class:`respfit.export.raster.Raster`, values (nk, nj, ni, 3) float32 mm); the
+    (:class:`respfit.export.raster.Raster`, values (3, nk, nj, ni) float32 mm); the
     forward raster's ``code`` is the model mask in the reference frame, the
     backward's in the state's."""
 
@@ -105,37 +105,35 @@ def sample(grid: ImageGeometry, raster: Raster, points: np.ndarray, *, chunk: in
     from scipy.ndimage import map_coordinates
 
     points = np.asarray(points, dtype=np.float64)
-    out = np.empty((len(points), raster.values.shape[3]), dtype=np.float64)
+    out = np.empty((len(points), raster.values.shape[0]), dtype=np.float64)
     lo = np.asarray(raster.lo, dtype=np.float64)
     for s in range(0, len(points), chunk):
         idx = grid.index_from_world(points[s:s + chunk]) - lo  # (m, 3) in (i, j, k)
         coords = idx[:, ::-1].T  # (3, m) in (k, j, i)
         for c in range(out.shape[1]):
-            out[s:s + chunk, c] = map_coordinates(raster.values[..., c], coords, order=1, mode="constant", cval=0.0)
+            out[s:s + chunk, c] = map_coordinates(raster.values[c], coords, order=1, mode="constant", cval=0.0)
     return out
 
 
-def voxel_centres(grid: ImageGeometry, raster: Raster, mask: np.ndarray) -> np.ndarray:
-    """(n, 3) world mm of the voxel centres where ``mask`` ((nk, nj, ni) bool, on the
-    raster's box) is true."""
-    kji = np.argwhere(mask)
-    return grid.world_from_index(kji[:, ::-1] + np.asarray(raster.lo))
-
-
-def inversion_error(fields: StateFields) -> dict:
+def inversion_error(fields: StateFields, *, chunk: int = 1 << 20) -> dict:
     """How far ``v`` is from the inverse of ``u``, over the voxel centres ``q`` inside
     the deformed tetrahedra: ``|v(q) + u(q + v(q))|`` mm (``u`` interpolated
-    trilinearly); ``mean_mm``, ``p95_mm``, ``max_mm``, ``voxels``."""
+    trilinearly); ``mean_mm``, ``p95_mm``, ``max_mm``, ``voxels``. Chunks of ``chunk``
+    voxels at a time."""
     b = fields.backward
-    inside = (b.code > 0) & (b.code != BAND)
-    q = voxel_centres(fields.grid, b, inside)
-    if not len(q):
+    flat = np.flatnonzero(((b.code > 0) & (b.code != BAND)).ravel())
+    if not len(flat):
         return {"voxels": 0, "mean_mm": None, "p95_mm": None, "max_mm": None}
-    v = b.values[inside].astype(np.float64)
-    u = sample(fields.grid, fields.forward, q + v)
-    e = np.linalg.norm(v + u, axis=1)
-    return {"voxels": int(len(e)), "mean_mm": float(e.mean()), "p95_mm": float(np.percentile(e, 95)),
-            "max_mm": float(e.max())}
+    errors = np.empty(len(flat), dtype=np.float32)
+    for s in range(0, len(flat), chunk):
+        idx = flat[s:s + chunk]
+        kji = np.stack(np.unravel_index(idx, b.code.shape), axis=1)
+        q = fields.grid.world_from_index(kji[:, ::-1] + np.asarray(b.lo))
+        v = np.stack([b.values[c].ravel()[idx] for c in range(3)], axis=1).astype(np.float64)
+        u = sample(fields.grid, fields.forward, q + v)
+        errors[s:s + chunk] = np.linalg.norm(v + u, axis=1)
+    return {"voxels": int(len(errors)), "mean_mm": float(errors.mean(dtype=np.float64)),
+            "p95_mm": float(np.percentile(errors, 95)), "max_mm": float(errors.max())}
 
 
 def folded_fraction(tets: dict, moved: dict) -> dict:
@@ -168,6 +166,6 @@ def smooth_extension(grid: ImageGeometry, raster: Raster, sigma_mm: float) -> No
     outside = raster.code == 0
     sigma = float(sigma_mm) / np.asarray(grid.spacing, dtype=np.float64)[::-1]
     denominator = np.maximum(gaussian_filter(m, sigma, mode="constant"), 0.5)
-    for c in range(raster.values.shape[3]):
-        smoothed = gaussian_filter(raster.values[..., c] * m, sigma, mode="constant") / denominator
-        raster.values[..., c][outside] = smoothed[outside]
+    for c in range(raster.values.shape[0]):
+        smoothed = gaussian_filter(raster.values[c] * m, sigma, mode="constant") / denominator
+        raster.values[c][outside] = smoothed[outside]

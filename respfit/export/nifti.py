@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-#: zlib level of the written .nii.gz: 6, the gzip and ITK default.
-COMPRESS_LEVEL = 6
+#: zlib level of the written .nii.gz: 1, the fastest (on a 512 x 512 x 287 field 16 s
+#: instead of 27 s at the default 6, for a file 6% larger).
+COMPRESS_LEVEL = 1
 #: Slices written per call of the gzip stream.
 _SLICES = 8
 
@@ -57,20 +58,20 @@ def nifti_header(grid, dtype, components: int = 1):
 
 
 def write_boxed(path: str | os.PathLike, grid, box_lo, box: np.ndarray, *, compresslevel: int = COMPRESS_LEVEL) -> Path:
-    """Write a ``.nii.gz`` image on ``grid`` that holds ``box`` ((nk, nj, ni) or (nk,
-    nj, ni, C), numpy order) with its first voxel at index ``box_lo`` (i, j, k), and
-    zeros everywhere else. The file is written under a temporary name beside ``path``
+    """Write a ``.nii.gz`` image on ``grid`` that holds ``box`` ((nk, nj, ni) for a
+    scalar image, (C, nk, nj, ni), components first, for a vector image; numpy order)
+    with its first voxel at index ``box_lo`` (i, j, k), and zeros everywhere else. The file is written under a temporary name beside ``path``
     and renamed when complete. Returns ``path``."""
     path = Path(path)
     box = np.asarray(box)
-    components = 1 if box.ndim == 3 else int(box.shape[3])
+    components = 1 if box.ndim == 3 else int(box.shape[0])
     dtype = box.dtype.newbyteorder("<") if box.dtype.byteorder == ">" else box.dtype
     header = nifti_header(grid, dtype, components)
     ni, nj, nk = (int(v) for v in grid.size)
     i0, j0, k0 = (int(v) for v in box_lo)
-    bk, bj, bi = box.shape[:3]
+    bk, bj, bi = box.shape[-3:]
     if min(i0, j0, k0) < 0 or i0 + bi > ni or j0 + bj > nj or k0 + bk > nk:
-        raise ValueError(f"box at {box_lo} of shape {box.shape[:3]} does not fit the grid {grid.size}")
+        raise ValueError(f"box at {box_lo} of shape {box.shape[-3:]} does not fit the grid {grid.size}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.partial")
     try:
@@ -83,8 +84,8 @@ def write_boxed(path: str | os.PathLike, grid, box_lo, box: np.ndarray, *, compr
                     slab = np.zeros((ks, nj, ni), dtype=dtype)
                     lo, hi = max(k, k0), min(k + ks, k0 + bk)
                     if lo < hi:
-                        part = box[lo - k0:hi - k0]
-                        slab[lo - k:hi - k, j0:j0 + bj, i0:i0 + bi] = part if components == 1 else part[..., c]
+                        part = box[lo - k0:hi - k0] if components == 1 else box[c, lo - k0:hi - k0]
+                        slab[lo - k:hi - k, j0:j0 + bj, i0:i0 + bi] = part
                     out.write(slab.tobytes())
         os.replace(tmp, path)
     except BaseException:

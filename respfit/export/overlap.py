@@ -124,7 +124,7 @@ def _image(array: np.ndarray, grid: ImageGeometry, lo=(0, 0, 0)):
 def warp_mask(mask: np.ndarray, label_grid: ImageGeometry, field_grid: ImageGeometry, field_lo, field: np.ndarray,
               *, slab: int = 32) -> np.ndarray:
     """The (z, y, x) bool ``mask`` on ``label_grid`` warped through the displacement
-    field ``field`` ((nk, nj, ni, 3) mm, at index ``field_lo`` of ``field_grid``, 0
+    field ``field`` ((3, nk, nj, ni) mm, at index ``field_lo`` of ``field_grid``, 0
     elsewhere) with SimpleITK's Resample (nearest neighbour) and
     DisplacementFieldTransform, as a user would warp it; slab by slab."""
     import SimpleITK as sitk
@@ -135,7 +135,8 @@ def warp_mask(mask: np.ndarray, label_grid: ImageGeometry, field_grid: ImageGeom
     moving = _image(mask.astype(np.uint8), label_grid)
     # the field's box in the labels' index space
     f_lo = np.asarray(field_lo, dtype=float)
-    f_hi = f_lo + np.asarray(field.shape[:3][::-1], dtype=float) - 1
+    shape_ijk = np.asarray(field.shape[1:][::-1])
+    f_hi = f_lo + shape_ijk - 1
     corners = np.array([[a, b, c] for a in (f_lo[0], f_hi[0]) for b in (f_lo[1], f_hi[1]) for c in (f_lo[2], f_hi[2])])
     idx = label_grid.index_from_world(field_grid.world_from_index(corners))
     size = np.asarray(label_grid.size)
@@ -151,11 +152,12 @@ def warp_mask(mask: np.ndarray, label_grid: ImageGeometry, field_grid: ImageGeom
         # the field's voxels that reach this slab (one voxel more on each side)
         c = label_grid.world_from_index(np.array([region_lo, region_lo + region_size - 1], dtype=float))
         fi = (c - np.asarray(field_grid.origin)) @ to_field.T - f_lo
-        flo = np.clip(np.floor(fi.min(axis=0)) - 1, 0, np.asarray(field.shape[:3][::-1])).astype(int)
-        fhi = np.clip(np.ceil(fi.max(axis=0)) + 2, 0, np.asarray(field.shape[:3][::-1])).astype(int)
+        flo = np.clip(np.floor(fi.min(axis=0)) - 1, 0, shape_ijk).astype(int)
+        fhi = np.clip(np.ceil(fi.max(axis=0)) + 2, 0, shape_ijk).astype(int)
         if np.any(fhi <= flo):
             continue
-        part = np.ascontiguousarray(field[flo[2]:fhi[2], flo[1]:fhi[1], flo[0]:fhi[0]], dtype=np.float64)
+        part = np.stack([field[c, flo[2]:fhi[2], flo[1]:fhi[1], flo[0]:fhi[0]] for c in range(3)],
+                        axis=-1).astype(np.float64)
         transform = sitk.DisplacementFieldTransform(_image(part, field_grid, np.asarray(field_lo) + flo))
         ref = sitk.Image([int(v) for v in region_size], sitk.sitkUInt8)
         ref.SetSpacing(label_grid.spacing)
@@ -172,6 +174,17 @@ def dice(a: np.ndarray, b: np.ndarray) -> float | None:
     return None if total == 0 else 2.0 * int(np.count_nonzero(a & b)) / total
 
 
+def _distance_to(mask: np.ndarray, spacing_zyx) -> np.ndarray:
+    """(z, y, x) float32: each voxel's distance (mm) to the nearest voxel of ``mask``
+    (0 on it): SimpleITK's Maurer distance map (exact, Euclidean, multi-threaded)."""
+    import SimpleITK as sitk
+
+    image = sitk.GetImageFromArray(mask.astype(np.uint8))
+    image.SetSpacing(tuple(float(v) for v in reversed(spacing_zyx)))
+    d = sitk.SignedMaurerDistanceMap(image, insideIsPositive=False, squaredDistance=False, useImageSpacing=True)
+    return np.maximum(sitk.GetArrayViewFromImage(d), 0.0)
+
+
 def hd95(a: np.ndarray, b: np.ndarray, spacing_zyx) -> float | None:
     """95th-percentile Hausdorff distance (mm) of two bool (z, y, x) masks, the larger
     of the two directed 95th percentiles between their surface voxels (None if either
@@ -186,8 +199,8 @@ def hd95(a: np.ndarray, b: np.ndarray, spacing_zyx) -> float | None:
     cross = ndi.generate_binary_structure(3, 1)
     surf_a = a & ~ndi.binary_erosion(a, cross, border_value=0)
     surf_b = b & ~ndi.binary_erosion(b, cross, border_value=0)
-    d_ab = ndi.distance_transform_edt(~surf_b, sampling=spacing_zyx)[surf_a]
-    d_ba = ndi.distance_transform_edt(~surf_a, sampling=spacing_zyx)[surf_b]
+    d_ab = _distance_to(surf_b, spacing_zyx)[surf_a]
+    d_ba = _distance_to(surf_a, spacing_zyx)[surf_b]
     return float(max(np.percentile(d_ab, 95), np.percentile(d_ba, 95)))
 
 

@@ -14,8 +14,9 @@ distance :func:`respfit.meshing.tetra.embed` reports.
 
 Precedence, fixed and deterministic: a voxel inside several tetrahedra (a shared
 face, two organs touching) keeps the first one visited (meshes in the order given,
-tetrahedra in index order); inside beats band; in the band the nearest wins, ties to
-the first. Inverted tetrahedra (negative volume) are rasterised alike (the
+tetrahedra in index order); inside beats band (every mesh's inside is rasterised
+before any band); in the band the nearest of the tetrahedra with a node on the mesh's
+boundary wins, ties to the first. Inverted tetrahedra (negative volume) are rasterised alike (the
 barycentric test does not depend on orientation); degenerate ones (volume under
 1e-12 mm^3) are skipped.
 
@@ -41,7 +42,9 @@ _INSIDE_EPS = 1e-9
 @kernel(nogil=True)
 def _rasterise_mesh(points, tets, values, code_value, origin, m, m_inv, lo, hi, band_index, band_mm,
                     out_values, out_dist, out_code):
-    """Rasterise one mesh into the box arrays (in place). points (N, 3) world mm; tets
+    """Rasterise one mesh into the box arrays (in place): the voxels inside its
+    tetrahedra when ``band_mm`` is 0, else only the band (voxels inside some
+    tetrahedron already are skipped at once). points (N, 3) world mm; tets
     (T, 4); values (N, C); lo, hi (3,) int64 box (i, j, k); band_index (3,) the band in
     voxels per index axis; out_values (nk, nj, ni, C) float32; out_dist (nk, nj, ni)
     float32 (inf where nothing yet, 0 inside); out_code (nk, nj, ni) uint8."""
@@ -92,6 +95,9 @@ def _rasterise_mesh(points, tets, values, code_value, origin, m, m_inv, lo, hi, 
         for kk in range(box_lo[2], box_hi[2]):
             for jj in range(box_lo[1], box_hi[1]):
                 for ii in range(box_lo[0], box_hi[0]):
+                    zk, zj, zi = kk - lo[2], jj - lo[1], ii - lo[0]
+                    if out_dist[zk, zj, zi] == 0.0:
+                        continue  # inside a tetrahedron visited before: the first one wins
                     x0 = origin[0] + m[0, 0] * ii + m[0, 1] * jj + m[0, 2] * kk
                     x1 = origin[1] + m[1, 0] * ii + m[1, 1] * jj + m[1, 2] * kk
                     x2 = origin[2] + m[2, 0] * ii + m[2, 1] * jj + m[2, 2] * kk
@@ -102,11 +108,10 @@ def _rasterise_mesh(points, tets, values, code_value, origin, m, m_inv, lo, hi, 
                     lam[2] = inv[1, 0] * r0 + inv[1, 1] * r1 + inv[1, 2] * r2
                     lam[3] = inv[2, 0] * r0 + inv[2, 1] * r1 + inv[2, 2] * r2
                     lam[0] = 1.0 - lam[1] - lam[2] - lam[3]
-                    zk, zj, zi = kk - lo[2], jj - lo[1], ii - lo[0]
                     low = min(min(lam[0], lam[1]), min(lam[2], lam[3]))
                     if low >= -_INSIDE_EPS:
-                        if out_dist[zk, zj, zi] == 0.0:
-                            continue  # inside an earlier tetrahedron: the first one wins
+                        if band_mm > 0.0:
+                            continue  # the band pass: inside voxels were done by the inside pass
                         dist = 0.0
                         code = code_value
                     else:
@@ -131,22 +136,31 @@ def _rasterise_mesh(points, tets, values, code_value, origin, m, m_inv, lo, hi, 
                     out_dist[zk, zj, zi] = dist
                     out_code[zk, zj, zi] = code
                     for comp in range(n_comp):
-                        out_values[zk, zj, zi, comp] = (lam[0] * values[a, comp] + lam[1] * values[b, comp]
+                        out_values[comp, zk, zj, zi] = (lam[0] * values[a, comp] + lam[1] * values[b, comp]
                                                         + lam[2] * values[c, comp] + lam[3] * values[d, comp])
+
+
+def boundary_tetrahedra(tets: np.ndarray) -> np.ndarray:
+    """(T,) bool: the tetrahedra with a node on the mesh's boundary (a face that only
+    one tetrahedron has); the band's nearest tetrahedron is always one of them."""
+    faces = np.sort(tets[:, [1, 2, 3, 0, 3, 2, 0, 1, 3, 0, 2, 1]].reshape(-1, 4, 3), axis=2).reshape(-1, 3)
+    _, inverse, counts = np.unique(faces, axis=0, return_inverse=True, return_counts=True)
+    on_boundary = np.zeros(int(tets.max(initial=-1)) + 1, dtype=bool)
+    on_boundary[faces[counts[inverse.ravel()] == 1].ravel()] = True
+    return on_boundary[tets].any(axis=1)
 
 
 @dataclass(frozen=True)
 class Raster:
     """What :func:`rasterise` returns, on the box ``lo <= (i, j, k) < hi`` of its grid:
-    ``values`` (nk, nj, ni, C) float32 (0 where no tetrahedron reaches), ``code``
-    (nk, nj, ni) uint8 (0 outside, the mesh's code inside, :data:`BAND`),
-    ``distance_mm`` (nk, nj, ni) float32 (0 inside, the band distance, inf outside)."""
+    ``values`` (C, nk, nj, ni) float32, components first (0 where no tetrahedron
+    reaches), ``code`` (nk, nj, ni) uint8 (0 outside, the mesh's code inside,
+    :data:`BAND`)."""
 
     lo: tuple[int, int, int]
     hi: tuple[int, int, int]
     values: np.ndarray
     code: np.ndarray
-    distance_mm: np.ndarray
 
 
 def rasterise(grid, meshes, *, lo, hi, band_mm: float = 0.0, codes=None) -> Raster:
@@ -161,15 +175,22 @@ def rasterise(grid, meshes, *, lo, hi, band_mm: float = 0.0, codes=None) -> Rast
     hi = np.asarray(hi, dtype=np.int64)
     shape = tuple(int(v) for v in (hi - lo)[::-1])
     n_comp = int(np.shape(meshes[0][2])[1]) if meshes else 3
-    values = np.zeros(shape + (n_comp,), dtype=np.float32)
+    values = np.zeros((n_comp,) + shape, dtype=np.float32)
     dist = np.full(shape, np.inf, dtype=np.float32)
     code = np.zeros(shape, dtype=np.uint8)
     m = np.ascontiguousarray(grid.index_to_world, dtype=np.float64)
     m_inv = np.ascontiguousarray(np.linalg.inv(m))
     origin = np.asarray(grid.origin, dtype=np.float64)
     band_index = np.full(3, float(band_mm)) / np.asarray(grid.spacing, dtype=np.float64)
-    for number, (points, tets, vals) in enumerate(meshes):
-        _rasterise_mesh(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(tets, dtype=np.int64),
-                        np.ascontiguousarray(vals, dtype=np.float64), np.uint8(codes[number]), origin, m, m_inv,
-                        lo, hi, band_index, float(band_mm), values, dist, code)
-    return Raster(tuple(int(v) for v in lo), tuple(int(v) for v in hi), values, code, dist)
+    meshes = [(np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(t, dtype=np.int64),
+               np.ascontiguousarray(v, dtype=np.float64)) for p, t, v in meshes]
+    for number, (points, tets, vals) in enumerate(meshes):  # inside every mesh first
+        _rasterise_mesh(points, tets, vals, np.uint8(codes[number]), origin, m, m_inv, lo, hi, np.zeros(3), 0.0,
+                        values, dist, code)
+    if band_mm > 0:
+        for number, (points, tets, vals) in enumerate(meshes):  # then the band, from the boundary's tetrahedra
+            outer = boundary_tetrahedra(tets)
+            _rasterise_mesh(points, tets[outer], vals, np.uint8(codes[number]), origin, m, m_inv, lo, hi,
+                            band_index, float(band_mm), values, dist, code)
+    del dist
+    return Raster(tuple(int(v) for v in lo), tuple(int(v) for v in hi), values, code)
