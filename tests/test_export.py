@@ -236,6 +236,7 @@ def test_pvd_lists_the_pieces_meshio_reads(exported):
     assert np.abs(mesh.point_data["displacement_mm"]).max() > 1.0
 
 
+@pytest.mark.slow
 def test_export_frames_and_a_coarse_grid(phantom_fit, tmp_path):
     folder, fit = phantom_fit
     out = tmp_path / "frames"
@@ -253,6 +254,7 @@ def test_export_frames_and_a_coarse_grid(phantom_fit, tmp_path):
     assert len(ET.parse(out / "breathing_frames.pvd").getroot().find("Collection").findall("DataSet")) == 4 * 4
 
 
+@pytest.mark.slow
 def test_smooth_extension_fills_outside_the_model_and_keeps_it_inside(phantom_fit, tmp_path):
     folder, fit = phantom_fit
     out = tmp_path / "smooth"
@@ -266,6 +268,7 @@ def test_smooth_extension_fills_outside_the_model_and_keeps_it_inside(phantom_fi
     assert np.abs(zero[~mask]).max() == 0.0 and np.abs(smooth[~mask]).max() > 1.0
 
 
+@pytest.mark.slow
 def test_missing_labels_skip_the_overlap_with_the_reason(phantom_fit, tmp_path):
     folder, fit = phantom_fit
     labels = folder / "phantom" / "exhale.nii.gz"
