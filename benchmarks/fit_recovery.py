@@ -252,12 +252,13 @@ def run_task(task: dict) -> dict:
     """One run in this process; its record."""
     from respfit.model.parameters import NAMES
     from respfit.optimizers import get_optimizer_class
-    from respfit.problem import scalarization_spec
+    from respfit.optimizers.scalarization import scalarization_spec
+    from respfit.organs import ALPHA_ORGAN
 
     t0 = time.perf_counter()
     name = task["optimizer"]
     cls = None if name in EXTRA else get_optimizer_class(name)
-    scal = scalarization_spec(cls, ("diaphragm", "liver")) if cls is not None else None
+    scal = scalarization_spec(cls, ("diaphragm", "liver"), alpha_name=ALPHA_ORGAN) if cls is not None else None
     problem = problem_for(task["bundle"], task["state"], scal)
     hard = problem_for(task["bundle"], task["state"], None)
     x_true = np.asarray(task["x_true"])

@@ -87,11 +87,12 @@ def test_the_recovery_pipelines_are_valid_study_files():
 
 def test_a_problem_with_other_model_settings_is_the_problem_built_with_them(toy_bundle):
     from respfit.patient import load_patient
-    from respfit.problem import RespirationProblem
+    from respfit.problem import ProblemOptions, RespirationProblem
 
     patient = load_patient(toy_bundle.path)
     hard = RespirationProblem(patient, "exhale")
-    smooth = RespirationProblem(patient, "exhale", model_settings={"membership": "smooth", "ramp_mm": 3.0})
+    smooth = RespirationProblem(patient, "exhale",
+                                options=ProblemOptions(model_settings={"membership": "smooth", "ramp_mm": 3.0}))
     variant = hard.with_model_settings({"membership": "smooth", "ramp_mm": 3.0})
     x = DEFAULT_SPACE.from_unit(np.random.default_rng(1).random((6, 15)))
     x[:, INDEX["d_diaph"]] = 20.0

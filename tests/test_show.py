@@ -124,11 +124,14 @@ def test_summary_states_the_fitness_of_the_run():
 @pytest.fixture(scope="module")
 def smooth_fit(toy_bundle, tmp_path_factory):
     """Two adaptive-ea runs with the smooth membership model (not the default)."""
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
+    from respfit.optimizers import get_optimizer
+    from respfit.problem import ProblemOptions
 
     out = tmp_path_factory.mktemp("show") / "smooth.json"
-    fit(toy_bundle.path, optimizer="adaptive-ea", budget=48, seed=1, runs=2, settings={"population_size": 16},
-        model_settings={"membership": "smooth"}, workers=1, output=out)
+    fit(toy_bundle.path, output=out, optimizer=get_optimizer("adaptive-ea", population_size=16),
+        plan=FitPlan(budget=48, seed=1, runs=2), problem=ProblemOptions(model_settings={"membership": "smooth"}),
+        workers=1)
     return out
 
 
@@ -144,7 +147,8 @@ def test_show_writes_summary_plot_and_maps_of_the_fitted_model(smooth_fit, tmp_p
     assert main(["show", str(smooth_fit), "-o", str(out)]) == 0
     text = capsys.readouterr().out
     assert "exhale run 2 (seed 2)" in text and "membership=smooth" in text and "no motion" in text
-    assert text.rstrip().endswith(f"wrote {out / 'exhale' / 'error_maps.png'}")
+    assert f"wrote {out / 'exhale' / 'error_maps.png'}" in text
+    assert text.rstrip().endswith(f"wrote {out / 'index.html'}")
     for name in ("convergence.png", "exhale/error_maps.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000, name
@@ -177,7 +181,8 @@ def test_show_draws_a_front_with_other_optimisers_best_points(smooth_fit, toy_bu
     import json
 
     from respfit.cli import main
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
+    from respfit.problem import ProblemOptions
 
     result = json.loads(smooth_fit.read_text(encoding="utf-8"))
     runs = result["runs"]
@@ -188,8 +193,8 @@ def test_show_draws_a_front_with_other_optimisers_best_points(smooth_fit, toy_bu
     mo = tmp_path / "mo.json"
     mo.write_text(json.dumps(result))
     nm = tmp_path / "nm.json"
-    fit(toy_bundle.path, optimizer="nelder-mead", budget=20, model_settings={"membership": "smooth"}, workers=1,
-        output=nm)
+    fit(toy_bundle.path, output=nm, optimizer="nelder-mead", plan=FitPlan(budget=20),
+        problem=ProblemOptions(model_settings={"membership": "smooth"}), workers=1)
     out = tmp_path / "report"
     assert main(["show", str(mo), "--compare", str(nm), "-o", str(out), "-q"]) == 0
     data = (out / "exhale" / "pareto.png").read_bytes()
