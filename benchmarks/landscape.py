@@ -16,6 +16,11 @@ parameters are known. Figures (PNG) in ``--figures``:
 - ``pairs.png``: the fitness on a grid over a few pairs of parameters, the others at
   the truth, hard and smooth side by side (log colour scale, truth marked).
 
+With ``--runs RUNS.jsonl`` (benchmarks/fit_recovery.py's record), also the fitness along
+the straight line in the unit cube from the truth (t = 0) to the end point of the
+patient's failed run with the largest summed excess (t = 1), hard and smooth: how wide
+the truth's funnel is and what lies between it and the point the fit stopped at.
+
 Printed per parameter: the fitness range along its slice, the number of local minima
 along the whole-range slice (hard / smooth), and on the fine slice the share of steps
 between neighbouring points where the hard fitness does not change at all (a
@@ -71,6 +76,7 @@ def main(argv=None):
     ap.add_argument("--ramp", type=float, default=4.0, help="the smooth membership's ramp (mm)")
     ap.add_argument("--points", type=int, default=61)
     ap.add_argument("--grid", type=int, default=41)
+    ap.add_argument("--runs", type=Path, default=None, help="fit_recovery's recovery-runs.jsonl: the line to a failed run")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     folder = args.output / "patients" / args.patient
@@ -171,6 +177,25 @@ def main(argv=None):
         fine = (f"{r['plateau']:14.2f} {r['jump']:8.3f} {r['minima_fine_h']:>7}/{r['minima_fine_s']:<8}"
                 if "plateau" in r else "")
         print(f"{name:<22} {r['range_h'][0]:7.3f}-{r['range_h'][1]:<9.3f} {r['minima_h']:>9}/{r['minima_s']:<9} {fine}")
+    if args.runs is not None:
+        records = [json.loads(line) for line in args.runs.read_text().splitlines() if line.strip()]
+        failed = [r for r in records if r.get("patient") == args.patient and r.get("state") == state
+                  and not r.get("success", True)]
+        if not failed:
+            print(f"\nno failed run of {args.patient}/{state} in {args.runs}")
+        else:
+            worst = max(failed, key=lambda r: sum(r["excess_mm"]))
+            u0, u1 = DEFAULT_SPACE.to_unit(x_true), DEFAULT_SPACE.to_unit(np.asarray(worst["x"]))
+            t = np.linspace(-0.1, 1.1, 25)
+            X = DEFAULT_SPACE.from_unit(np.clip(u0[None, :] + t[:, None] * (u1 - u0)[None, :], 0.0, 1.0))
+            print(f"\nfitness along the line from the truth (t = 0) to the end of {worst['label']} seed "
+                  f"{worst['seed']} (t = 1, excess {worst['excess_mm'][0]:+.2f} / {worst['excess_mm'][1]:+.2f} mm; "
+                  f"distance {np.linalg.norm(u1 - u0):.2f} in the unit cube):")
+            print("t      " + " ".join(f"{v:5.2f}" for v in t))
+            for problem, name in ((hard, "hard"), (smooth, f"s{args.ramp:g}")):
+                f, _ = _fitness(problem, X)
+                evaluations += len(X)
+                print(f"{name:<6} " + " ".join(f"{v:5.2f}" for v in f))
     print(f"\n{evaluations} evaluations, {time.perf_counter() - t0:.0f} s; figures in {args.figures}")
 
 

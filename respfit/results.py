@@ -90,10 +90,13 @@ def run_record(*, state: str, run: int, seed: int, res, problem, identity: dict,
     with no motion, the problem spec, the weights and the convergence history."""
     from .model.parameters import near_bounds
 
+    from .optimizers.staged import stage_summary
+
     names = problem.objective_names
     best = problem.report(res.x)
     diag = {o: best[o].pop("diagnostics") for o in best}
     front = getattr(res, "front", None)
+    history = _monotone(history_entry(r, names) for r in res.history)
     return {
         "state": state, "run": int(run), "seed": int(seed), "problem": problem.spec.to_dict(),
         "evaluations": int(res.evaluations), "generations": int(res.generations), "stop_reason": res.stop_reason,
@@ -104,7 +107,8 @@ def run_record(*, state: str, run: int, seed: int, res, problem, identity: dict,
         "best": best, "identity": identity, "diagnostics_at_best": diag,
         "near_bounds": near_bounds(res.x, problem.space),  # within 1% of a bound: the range, not the data, decided
         "weights_final": None if res.weights is None else by_organ(res.weights, names),
-        "history": _monotone(history_entry(r, names) for r in res.history),
+        "history": history,
+        "stages": stage_summary(history) or None,  # a staged fit: what ran, stage by stage
         "front": None if front is None else [
             {"vector": [float(v) for v in c.x], "rms_mm": by_organ(c.objectives, names)} for c in front],
         "compromise_rule": None if front is None else _compromise_rule(problem.spec.scalarization),

@@ -165,3 +165,27 @@ def test_normal_angles_search_14_dimensions_and_ask_for_15():
                                                               "population_size": 8})])
 def test_conformance(optimizer, check):
     check(optimizer)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+def test_respfit_fit_records_the_stages_and_reports_the_hard_model(toy_bundle, tmp_path, workers):
+    """A staged fit through respfit's fit on a real bundle: its smooth stages evaluated
+    on the smooth model (in this process or in worker processes, which rebuild each
+    stage's problem from its spec), the result's best scored on the problem's own hard
+    model, and the run listing its stages."""
+    from respfit.fit import FitPlan, fit
+    from respfit.patient import load_patient
+    from respfit.problem import RespirationProblem
+
+    opt = get_optimizer("staged-cma", ramps="8,2", population_size=6, stall_generations=3, restarts=0)
+    result = fit(toy_bundle.path, output=tmp_path / f"staged-{workers}.json", optimizer=opt,
+                 plan=FitPlan(budget=240, seed=1), workers=workers)
+    (run_,) = result["runs"]
+    kinds = [s["kind"] for s in run_["stages"]]
+    assert kinds[0] == "smooth" and run_["stages"][0]["ramp_mm"] == 8.0 and "own" in kinds
+    assert run_["problem"]["model_settings"] == {}
+    hard = RespirationProblem(load_patient(toy_bundle.path), "exhale")
+    e = hard.errors(np.array(run_["best_vector"]))
+    assert [run_["best"][o]["rms_mm"] for o in hard.objective_names] == pytest.approx(e.tolist(), abs=1e-12)
+    assert run_["best_fitness"] == pytest.approx(float(hard.scalarization(e[None, :])[0]), abs=1e-12)
