@@ -66,6 +66,7 @@ def check_output(path: str | os.PathLike, *, protect: Iterable[str | os.PathLike
         if parent.exists():
             if not parent.is_dir():
                 raise InputError(f"{what} {str(path)!r}: {str(parent)!r} is a file, not a folder; choose another path")
+            check_writable(parent, path, what=what)
             break
     for other in protect:
         o = Path(other).resolve()
@@ -73,6 +74,18 @@ def check_output(path: str | os.PathLike, *, protect: Iterable[str | os.PathLike
             raise InputError(f"{what} {str(path)!r} is, holds or lies inside the input {str(other)!r}; "
                              "write it somewhere else (--force never replaces an input)")
     return path
+
+
+def check_writable(folder: Path, path: Path, *, what: str = "output") -> None:
+    """An InputError unless a file can be made in ``folder`` (where ``path`` or its
+    staging sibling will be written): refused before any work, not after it."""
+    from .errors import describe_os_error
+
+    try:
+        tempfile.TemporaryFile(dir=folder).close()
+    except OSError as exc:
+        exc.filename = str(folder)
+        raise InputError(f"{what} {str(path)!r}: cannot write there: {describe_os_error(exc)}") from None
 
 
 def check_new_output(path: str | os.PathLike, *, force: bool = False,

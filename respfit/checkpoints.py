@@ -20,7 +20,7 @@ from pathlib import Path
 from ._io import atomic_write_json
 from .errors import InputError
 
-HEADER_FORMAT = "respfit-checkpoints/2"
+HEADER_FORMAT = "respfit-checkpoints/3"
 
 
 def checkpoint_dir(output: str | os.PathLike) -> Path:
@@ -34,7 +34,7 @@ def differences(then: dict, now: dict) -> list[str]:
     names = {"bundle_manifest_sha256": "bundle (its manifest)"}
     out = []
     for key in dict.fromkeys(list(then) + list(now)):
-        if key in ("format", "bundle"):
+        if key in ("format", "bundle", "bundle_path"):  # the same bundle by its manifest, wherever it is
             continue
         a, b = then.get(key), now.get(key)
         if a == b:

@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import time
 from pathlib import Path
 
-from ._validation import whole_number
 from ._io import check_output
+from ._lock import lock_output
+from ._validation import whole_number
 from ._workers import usable_cores
 from .errors import OutputExistsError
 
@@ -28,13 +30,29 @@ log = logging.getLogger("respfit.demo")
 #: The demo's choices: about 15 s on two cores (compiled kernels cached), and a fit that
 #: visibly improves both organs (E_RMS: diaphragm 7.1 -> 2.1 mm, liver 9.0 -> 1.9 mm).
 DEMO = {"case": "A", "scale": 0.5, "budget": 1500, "population_size": 60, "seed": 0}
+#: The file that marks a folder as made by the demo: a later demo replaces only such a folder.
+MARKER = ".respfit-demo"
 
 
 def demo(out_dir: str | os.PathLike = "respfit-demo", *, force: bool = False, workers: int | None = None,
          budget: int = DEMO["budget"]) -> tuple[str, list[Path]]:
     """Run the demo into ``out_dir``; return the summary text and the files written."""
-    import shutil
+    out = check_output(out_dir, what="-o")
+    for name, value in (("--budget", budget), ("--workers", workers)):
+        if value is not None:
+            whole_number(name, value)
+    with lock_output(out, what="the demo folder"):  # a second demo into this folder is refused meanwhile
+        if out.exists():
+            if not (force or (out / MARKER).is_file()):
+                raise OutputExistsError(f"{out} already exists and was not made by respfit demo; choose another -o "
+                                        "or pass --force to replace it")
+            shutil.rmtree(out)  # a folder an earlier demo made (or --force)
+        out.mkdir(parents=True)
+        (out / MARKER).write_text("made by respfit demo; the next demo into this folder replaces it\n")
+        return _run(out, workers=workers, budget=budget)
 
+
+def _run(out: Path, *, workers, budget) -> tuple[str, list[Path]]:
     from .fit import FitPlan, fit
     from .optimizers import get_optimizer
     from .phantom import make_phantom
@@ -42,14 +60,6 @@ def demo(out_dir: str | os.PathLike = "respfit-demo", *, force: bool = False, wo
     from .show import show
     from .warmup import warm_up
 
-    out = check_output(out_dir, what="-o")
-    for name, value in (("--budget", budget), ("--workers", workers)):
-        if value is not None:
-            whole_number(name, value)
-    if out.exists():
-        if not force:
-            raise OutputExistsError(f"{out} already exists; choose another -o or pass --force to replace it")
-        shutil.rmtree(out)
     workers = workers or usable_cores()
     t0 = time.perf_counter()
     try:

@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Callable
 from ._io import atomic_write_json, check_output
 from ._validation import choice, known_keys, whole_number
 from ._version import __version__
+from ._lock import OutputLock
 from .checkpoints import CheckpointStore, checkpoint_dir, read_header
 from .errors import InputError
 from .results import RESULT_FORMAT, progress_text, run_record, summary
@@ -236,7 +237,7 @@ def fit(bundle: str | os.PathLike, *, output: str | os.PathLike, problem: Proble
     """
     from .optimizers import get_optimizer
     from .patient import load_patient
-    from .problem import ProblemOptions, RespirationProblem
+    from .problem import ProblemOptions
 
     output = _check_output(bundle, output)
     problem = ProblemOptions() if problem is None else problem
@@ -258,11 +259,26 @@ def fit(bundle: str | os.PathLike, *, output: str | os.PathLike, problem: Proble
     patient = load_patient(bundle)
     states = _states(patient, plan.states)
     terms = _problem_terms(opt_cls, problem, states, plan)
-    header = {
-        "bundle": str(patient.path.resolve()), "bundle_manifest_sha256": patient.manifest_sha256,
+    header = {  # the bundle as given (so a resumed fit records the same problem) and where it is
+        "bundle": str(patient.path), "bundle_path": str(patient.path.resolve()),
+        "bundle_manifest_sha256": patient.manifest_sha256,
         "optimizer": name, "settings": full_settings, "problem": problem.to_dict(),
         "plan": {**plan.to_dict(), "states": list(states)},
     }
+    lock = OutputLock(output, what="the fit result and its checkpoints").acquire()  # one writer at a time
+    try:
+        return _fit_states(patient, states, terms, header, output=output, problem=problem, name=name,
+                           settings=settings, full_settings=full_settings, opt_cls=opt_cls, plan=plan,
+                           if_exists=if_exists, workers=workers, evaluator=evaluator, progress=progress)
+    finally:
+        lock.release()
+
+
+def _fit_states(patient, states, terms, header, *, output, problem, name, settings, full_settings, opt_cls, plan,
+                if_exists, workers, evaluator, progress) -> dict:
+    """The runs of :func:`fit` once its output is locked: checkpoints, the runs, the result."""
+    from .problem import RespirationProblem
+
     store = CheckpointStore(output)
     store.open(header, resume=if_exists == "resume", force=if_exists == "replace")
 
@@ -338,7 +354,6 @@ def _run_one(key: RunKey, problem, identity: dict, store: CheckpointStore, *, op
     ckpt_file = store.state_file(key.slug)
     callbacks = [_Progress(key, runs_total, budget, problem.objective_names, report=progress),
                  Checkpoint(ckpt_file, min_interval_s=CHECKPOINT_INTERVAL_S)]
-    t0 = time.perf_counter()
     if resume and ckpt_file.is_file():
         log.info("%s: resuming from %s", key.slug, ckpt_file)
         res = resume_run(load_checkpoint(ckpt_file), problem, callbacks=callbacks)
@@ -346,7 +361,7 @@ def _run_one(key: RunKey, problem, identity: dict, store: CheckpointStore, *, op
         res = run_opt(get_optimizer(optimizer, **dict(settings or {})), problem, budget=budget, seed=key.seed,
                       callbacks=callbacks)
     return run_record(state=key.state, run=key.run, seed=key.seed, res=res, problem=problem, identity=identity,
-                      wall=time.perf_counter() - t0)
+                      wall=res.timing["total"])  # every session of a resumed run
 
 
 def resume_fit(output: str | os.PathLike, *, workers=None, progress: Callable[[str], None] | None = None,
@@ -367,6 +382,8 @@ def resume_fit(output: str | os.PathLike, *, workers=None, progress: Callable[[s
         from .optimizers import get_optimizer
 
         optimizer = get_optimizer(optimizer, **header["settings"])
-    return fit(given.get("bundle") or header["bundle"], output=output, if_exists="resume", workers=workers,
+    bundle = given.get("bundle") or (header["bundle"] if Path(header["bundle"]).is_dir()
+                                     else header.get("bundle_path", header["bundle"]))  # resumed from elsewhere
+    return fit(bundle, output=output, if_exists="resume", workers=workers,
                progress=progress, problem=ProblemOptions.from_mapping(problem, source=f"{output} checkpoints"),
                optimizer=optimizer, plan=FitPlan(**plan))

@@ -25,12 +25,20 @@ def test_demo_runs_the_pipeline_end_to_end(tmp_path, capsys):
     assert min(run["best"][o]["rms_mm"] / run["identity"][o]["rms_mm"] for o in ("diaphragm", "liver")) < 1.0
     assert (out / "report" / "convergence.png").is_file()
     assert (out / "report" / "exhale" / "liver.ply").is_file()
-    assert main(["demo", "-o", str(out)]) == 2  # exists: refused without --force
     capsys.readouterr()
-    assert main(["-q", "demo", "-o", str(out), "--force", "--budget", "60"]) == 0
+    assert main(["-q", "demo", "-o", str(out), "--budget", "60"]) == 0  # again: its own folder is replaced
     quiet = capsys.readouterr()
     assert quiet.out == "" and quiet.err == ""  # -q: no summary, no progress
     assert json.loads((out / "fit.json").read_text())["runs"][0]["evaluations"] == 60
+
+
+def test_the_demo_never_replaces_a_folder_it_did_not_make(tmp_path, capsys):
+    mine = tmp_path / "results"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("months of work")
+    assert main(["demo", "-o", str(mine)]) == 2
+    assert "was not made by respfit demo" in capsys.readouterr().err
+    assert (mine / "thesis.tex").read_text() == "months of work"
 
 
 @pytest.mark.parametrize("args, message", [

@@ -5,7 +5,10 @@ Each subcommand lives in its own module of this package, with two functions:
 library. Heavy imports happen inside ``run`` so that ``respfit --help`` is fast.
 
 A :class:`respfit.errors.RespfitError` becomes ``respfit: error: <message>`` on
-stderr and exit code 2 (a traceback only with ``--debug``); Ctrl-C exits 130.
+stderr and exit code 2 (a traceback only with ``--debug``), and so does an
+operating-system error on a path (permission, a missing folder, a full disk or quota, a
+read-only file system: :func:`respfit.errors.describe_os_error` names the path and what
+to do); Ctrl-C exits 130.
 
 Unix habits: progress and notes go to stderr (the ``respfit`` logger), results and
 summaries to stdout through :func:`respfit.cli._common.say`, which ``-q`` silences
@@ -119,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    from ..errors import RespfitError
+    from ..errors import RespfitError, describe_os_error
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -136,6 +139,11 @@ def _main(argv: list[str] | None) -> int:
         if args.debug:
             raise
         print(f"respfit {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if args.debug or isinstance(exc, BrokenPipeError):  # a closed stdout: main() ends quietly
+            raise
+        print(f"respfit {args.command}: error: {describe_os_error(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
         how = f"; {exc}" if str(exc) else ""

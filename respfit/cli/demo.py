@@ -21,7 +21,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="folder for everything the demo writes (default ./respfit-demo)")
     p.add_argument("--budget", type=int, default=None, metavar="N", help="evaluations of the fit (default 1500)")
     p.add_argument("--workers", type=int, default=None, metavar="W", help="processes (default: one per core this process may use)")
-    p.add_argument("--force", action="store_true", help="replace an existing demo folder")
+    p.add_argument("--force", action="store_true",
+                   help="replace the folder even if respfit demo did not make it (a folder an earlier demo made is "
+                        "replaced without it)")
     return p
 
 

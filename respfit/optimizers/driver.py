@@ -260,6 +260,10 @@ class RunState:
     stagnation: Stagnation | None = None
     history: list = field(default_factory=list)
     stop_reason: str | None = None
+    #: seconds the run has taken so far, in total and in the objective, over every
+    #: session (a resumed run counts the time before its interruption too)
+    elapsed_s: float = 0.0
+    objective_s: float = 0.0
 
     @property
     def evaluations(self) -> int:
@@ -429,6 +433,7 @@ def _drive(state: RunState, objective, callbacks: Iterable[Callable]) -> Optimiz
     callbacks = tuple(callbacks)
     t_start = time.perf_counter()
     t_obj = 0.0
+    before_s, before_obj_s = state.elapsed_s, state.objective_s  # earlier sessions of a resumed run
     try:
         while state.stop_reason is None:
             reason = _stop_reason(state)
@@ -458,6 +463,8 @@ def _drive(state: RunState, objective, callbacks: Iterable[Callable]) -> Optimiz
             state.history.append(record)
             if state.stagnation is not None:
                 state.stagnation.update(record, opt.scalarization)
+            state.elapsed_s = before_s + (time.perf_counter() - t_start)
+            state.objective_s = before_obj_s + t_obj
             stop = False
             for callback in callbacks:
                 stop = bool(callback(state, record)) or stop
@@ -483,4 +490,4 @@ def _drive(state: RunState, objective, callbacks: Iterable[Callable]) -> Optimiz
         evaluations=opt.evaluations, generations=len(state.history), budget=state.budget,
         stop_reason=state.stop_reason, seed=state.seed, objective=state.objective,
         history=tuple(state.history), front=front, compromise_rule=compromise,
-        timing={"objective": t_obj, "total": time.perf_counter() - t_start})
+        timing={"objective": before_obj_s + t_obj, "total": before_s + (time.perf_counter() - t_start)})

@@ -17,6 +17,7 @@ from .. import organs as organ_table
 from .. import patient as bundle
 from .._validation import whole_number
 from .._io import atomic_directory, atomic_write_json, check_new_output
+from .._lock import lock_output
 from .._workers import init_worker, stop_workers, worker_died
 from ..errors import InputError
 from ..imaging import labels_present, read_labels, scan_inputs
@@ -89,51 +90,52 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
     elif reference not in names:
         raise InputError(f"--reference {reference!r} is not a state of the inputs; the states are {', '.join(names)}")
     sources.sort(key=lambda s: s.name != reference)  # reference first, the rest in input order
-    remove_stale_staging(output)
-    t_start = time.perf_counter()
-    with atomic_directory(output, force=force, protect=protect) as staging:
-        atomic_write_json(staging / OWNER_FILE, owner_record(output))
-        readable = split_4d(sources, staging)
-        present = labels_present(read_labels(readable[0]))
-        if label_map is None:
-            label_map, why = choose_label_map(present, readable[0].where)
-            organs = _resolve_organs(organs, label_map)
-            choice = {"requested": AUTO, "chosen": label_map.name, "reason": why}
-        else:
-            check_fits(label_map, present, readable[0].where)
-            choice = {"requested": str(labels), "chosen": label_map.name, "reason": "named with --labels"}
-        settings.check_tetrahedral_organs(o for o in organs if o in TETRAHEDRAL_ORGANS)
-        tet_jobs = sum(o in TETRAHEDRAL_ORGANS for o in organs)
-        workers = workers or prepare_workers(int(np.prod(sources[0].geometry.size)), max(len(sources), tet_jobs))
-        log.info("preparing %d state(s) (%s; reference %s), organs %s, label map %s (%s), %d worker(s)",
-                 len(sources), ", ".join(names), reference, ", ".join(organs), label_map.name,
-                 "chosen by --labels auto: " + choice["reason"] if auto else "named with --labels", workers)
-        pool = (cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=init_worker)
-                if workers > 1 else InlineExecutor())
-        try:
-            state_reports, tet_reports = run_jobs(pool, readable, label_map, organs, settings, staging, reference)
-        except BaseException as exc:
-            # the jobs still running write into the staging folder, which is removed on the
-            # way out: wait for them (not waiting left it behind, half-written), or end them
-            # at once after an interruption
-            if isinstance(exc, KeyboardInterrupt):
-                stop_workers(pool)
+    with lock_output(output, what="the bundle being prepared"):  # one prepare per output at a time
+        remove_stale_staging(output)
+        t_start = time.perf_counter()
+        with atomic_directory(output, force=force, protect=protect) as staging:
+            atomic_write_json(staging / OWNER_FILE, owner_record(output))
+            readable = split_4d(sources, staging)
+            present = labels_present(read_labels(readable[0]))
+            if label_map is None:
+                label_map, why = choose_label_map(present, readable[0].where)
+                organs = _resolve_organs(organs, label_map)
+                choice = {"requested": AUTO, "chosen": label_map.name, "reason": why}
             else:
-                pool.shutdown(wait=True, cancel_futures=True)
-            if isinstance(exc, BrokenProcessPool):
-                raise worker_died("prepare") from None
-            raise
-        pool.shutdown(wait=True)
-        scratch = staging / ".scratch"
-        if scratch.exists():
-            for f in scratch.iterdir():
-                f.unlink()
-            scratch.rmdir()
-        manifest = build_manifest(sources, label_map, choice, organs, reference, settings, state_reports,
-                             tet_reports, staging, time.perf_counter() - t_start)
-        atomic_write_json(staging / bundle.MANIFEST, manifest)
-        (staging / OWNER_FILE).unlink()
+                check_fits(label_map, present, readable[0].where)
+                choice = {"requested": str(labels), "chosen": label_map.name, "reason": "named with --labels"}
+            settings.check_tetrahedral_organs(o for o in organs if o in TETRAHEDRAL_ORGANS)
+            tet_jobs = sum(o in TETRAHEDRAL_ORGANS for o in organs)
+            workers = workers or prepare_workers(int(np.prod(sources[0].geometry.size)), max(len(sources), tet_jobs))
+            log.info("preparing %d state(s) (%s; reference %s), organs %s, label map %s (%s), %d worker(s)",
+                     len(sources), ", ".join(names), reference, ", ".join(organs), label_map.name,
+                     "chosen by --labels auto: " + choice["reason"] if auto else "named with --labels", workers)
+            pool = (cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                           initializer=init_worker)
+                    if workers > 1 else InlineExecutor())
+            try:
+                state_reports, tet_reports = run_jobs(pool, readable, label_map, organs, settings, staging, reference)
+            except BaseException as exc:
+                # the jobs still running write into the staging folder, which is removed on the
+                # way out: wait for them (not waiting left it behind, half-written), or end them
+                # at once after an interruption
+                if isinstance(exc, KeyboardInterrupt):
+                    stop_workers(pool)
+                else:
+                    pool.shutdown(wait=True, cancel_futures=True)
+                if isinstance(exc, BrokenProcessPool):
+                    raise worker_died("prepare") from None
+                raise
+            pool.shutdown(wait=True)
+            scratch = staging / ".scratch"
+            if scratch.exists():
+                for f in scratch.iterdir():
+                    f.unlink()
+                scratch.rmdir()
+            manifest = build_manifest(sources, label_map, choice, organs, reference, settings, state_reports,
+                                 tet_reports, staging, time.perf_counter() - t_start)
+            atomic_write_json(staging / bundle.MANIFEST, manifest)
+            (staging / OWNER_FILE).unlink()
     for warning in manifest["warnings"]:
         log.warning("warning: %s", warning)
     log.info("bundle written to %s (%.1f s)", output, time.perf_counter() - t_start)

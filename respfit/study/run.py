@@ -24,8 +24,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .._io import atomic_write_json
+from .._io import atomic_write_json, check_output, check_writable
 from .._version import __version__
+from .._lock import lock_output
 from ..errors import InputError, RespfitError
 from .graph import RunTask, plan_runs
 from .progress import StudyProgress
@@ -192,6 +193,9 @@ def _check_dir(spec: StudySpec, directory: Path, resume: bool) -> None:
                              f"{now[k]!r} now); give another -o, or restore the study file")
     elif directory.is_dir() and any(directory.iterdir()):
         raise InputError(f"-o {directory}: exists and is not a study folder; give a new or empty folder")
+    check_output(directory, what="-o")  # a folder it can write in, before any work
+    if directory.is_dir():
+        check_writable(directory, directory, what="-o")
 
 
 def _record(spec: StudySpec, directory: Path, tasks, extra: dict) -> None:
@@ -242,6 +246,13 @@ def run_study(study: str | os.PathLike | StudySpec, output: str | os.PathLike | 
     security = _check_cluster(scheduler=scheduler, workers=workers, security=security)  # before any file
     _check_dir(spec, directory, resume)
     directory = directory.resolve()
+    with lock_output(directory, what="the study folder"):  # one study process per folder at a time
+        return _run(spec, directory, scheduler=scheduler, workers=workers, security=security,
+                    progress_every_s=progress_every_s, report=report)
+
+
+def _run(spec: StudySpec, directory: Path, *, scheduler, workers, security, progress_every_s, report) -> StudyResult:
+    """The body of :func:`run_study`, with the study folder locked."""
     (directory / "runs").mkdir(parents=True, exist_ok=True)
     if not (directory / STUDY_FILE).is_file():  # marks the folder as this study's from the start
         _record(spec, directory, [], {})
