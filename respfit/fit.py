@@ -37,7 +37,7 @@ from ._version import __version__
 from ._lock import OutputLock
 from .checkpoints import CheckpointStore, checkpoint_dir, read_header
 from .errors import InputError
-from .results import RESULT_FORMAT, progress_text, run_record, summary
+from .results import RESULT_FORMAT, progress_details, progress_text, run_record, summary
 
 if TYPE_CHECKING:
     from .problem import ProblemOptions
@@ -66,8 +66,9 @@ class RunKey:
 
 
 class _Progress:
-    """Per-generation progress line: state, run, generation, evaluations, best errors,
-    the optimiser's statistics, elapsed and remaining time.
+    """Per-generation progress line, within 80 columns: state (and run of several),
+    evaluations of the budget, each organ's best E_RMS, and the time left or spent;
+    the generation and the optimiser's statistics go to the debug log (``respfit -v``).
 
     The remaining time is the budget's at the rate measured after the first
     generation (which pays the one-off start: worker processes, compiled kernels), and
@@ -102,10 +103,13 @@ class _Progress:
         if now - self.last < self.every and not done:
             return
         self.last = now
+        elapsed = now - self.start
         remaining = None if done else self._remaining(now, record)
-        left = "done" if done else ("estimating the time left" if remaining is None else f"at most ~{remaining:.0f} s left")
-        self.report(f"{self.key.state} run {self.key.run + 1}/{self.runs_total} "
-                    f"{progress_text(record, self.names, self.budget)}; {now - self.start:.0f} s elapsed, {left}")
+        when = (f"done in {elapsed:.0f} s" if done else f"{elapsed:.0f} s so far" if remaining is None
+                else f"at most ~{remaining:.0f} s left")
+        run = f" run {self.key.run + 1}/{self.runs_total}" if self.runs_total > 1 else ""
+        self.report(f"{self.key.state}{run}: {progress_text(record, self.names, self.budget)}, {when}")
+        log.debug("%s%s %s", self.key.state, run, progress_details(record))
 
 
 @functools.lru_cache(maxsize=None)
@@ -321,6 +325,10 @@ def _fit_states(patient, states, terms, header, *, output, problem, name, settin
         if own_evaluator:
             evaluator.close()
     result["summary"] = summary(result["runs"], result["objectives"])
+    for state, entry in result["summary"].items():
+        if entry["worse_than_no_motion"]:
+            log.warning("warning: %s: the fit is worse than no motion for %s (%.0f evaluations); fit again with a "
+                        "larger budget", state, ", ".join(entry["worse_than_no_motion"]), entry["mean_evaluations"])
     atomic_write_json(output, result)
     store.clear()
     return result

@@ -207,17 +207,21 @@ def _unambiguous(path: Path) -> Iterator[str]:
 
 
 def _reader_info(path: Path) -> sitk.ImageFileReader:
+    if path.is_file() and path.stat().st_size == 0:
+        raise InputError(f"{path}: is empty (0 bytes); give a label volume (NIfTI, NRRD, MHA/MHD or a DICOM series "
+                         "folder), or write this one again")
     reader = sitk.ImageFileReader()
     with _unambiguous(path) as p:
         reader.SetFileName(p)
         try:
             reader.ReadImageInformation()
         except RuntimeError as exc:
-            first = str(exc).strip().splitlines()
-            detail = next((ln for ln in first if "Could not create IO" in ln or "error" in ln.lower()), "")
+            text = str(exc)
+            detail = ("no image reader recognises its format" if "ImageIO" in text or "Could not create IO" in text
+                      else "the file is damaged or cut short")
             raise InputError(
-                f"{path}: cannot be read as an image ({detail.strip() or 'unknown format or corrupt file'}); "
-                "give a label volume that SimpleITK reads (NIfTI, NRRD, MHA/MHD or a DICOM series folder)"
+                f"{path}: cannot be read as an image ({detail}); give a label volume that SimpleITK reads "
+                "(NIfTI, NRRD, MHA/MHD or a DICOM series folder)"
             ) from None
     return reader
 

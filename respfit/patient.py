@@ -357,10 +357,9 @@ def _validate(path: Path, manifest: dict, digest: str, *, verify_hashes: bool) -
         raise BundleError(f"{where}: is not a respfit bundle manifest (format {manifest.get('format') if isinstance(manifest, dict) else None!r})")
     version = manifest.get("format_version")
     if version != FORMAT_VERSION:
-        raise BundleError(
-            f"{where}: bundle format version {version!r}, but this respfit reads version {FORMAT_VERSION}; "
-            "prepare the bundle again with this respfit"
-        )
+        made = "records no format version (an early respfit's)" if version is None else f"is format version {version!r}"
+        raise BundleError(f"{where}: the bundle {made}, and this respfit reads version {FORMAT_VERSION}; "
+                          "prepare the bundle again with this respfit")
     for key in ("states", "reference", "organs", "tetrahedra", "meshes", "files", "image"):
         if key not in manifest:
             raise BundleError(f"{where}: lacks the {key!r} entry; the bundle is incomplete, prepare it again")

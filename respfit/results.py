@@ -21,7 +21,7 @@ from .errors import InputError
 
 RESULT_FORMAT = "respfit-fit/2"
 
-__all__ = ["RESULT_FORMAT", "history_entry", "progress_text", "format_info", "run_record", "summary",
+__all__ = ["RESULT_FORMAT", "worse_than_no_motion", "history_entry", "progress_text", "progress_details", "format_info", "run_record", "summary",
            "csv_rows", "write_csv", "load_result", "best_run", "pick_run", "total_rms_mm", "by_organ"]
 
 
@@ -69,12 +69,21 @@ def format_info(info: dict | None) -> str:
 
 
 def progress_text(record, objective_names, budget: int | None = None) -> str:
-    """The per-generation part of a progress line: evaluations (of ``budget``), each
-    organ's best E_RMS (at the best weighted fitness) and the optimiser's statistics."""
-    errors = ", ".join(f"{o} {e:.3f} mm" for o, e in by_organ(record.best_objectives, objective_names).items())
-    info = format_info(record.info)
+    """The per-generation part of a progress line, short enough for an 80-column
+    terminal: evaluations (of ``budget``) and each organ's E_RMS at the best weighted
+    fitness, e.g. ``2400/20000 evals, diaphragm 1.23, liver 2.35 mm``. The generation
+    and the optimiser's statistics are in :func:`progress_details` (and in the result's
+    history)."""
+    errors = ", ".join(f"{o} {e:.2f}" for o, e in by_organ(record.best_objectives, objective_names).items())
     count = f"{record.evaluations}" + ("" if budget is None else f"/{budget}")
-    return f"gen {record.generation}: {count} evaluations, best E_RMS {errors}" + (f"; {info}" if info else "")
+    return f"{count} evals, {errors} mm"
+
+
+def progress_details(record) -> str:
+    """The generation and the optimiser's statistics (:func:`format_info`) of a record,
+    for a detailed progress line (``respfit -v``)."""
+    info = format_info(record.info)
+    return f"gen {record.generation}" + (f": {info}" if info else "")
 
 
 def named_params(x) -> dict:
@@ -126,10 +135,17 @@ def _compromise_rule(scalarization: dict) -> str:
     return f"the member of the front with the lowest weighted sum of E_RMS ({w})"
 
 
+def worse_than_no_motion(run: dict) -> list[str]:
+    """The organs whose final E_RMS in a RUN record is above their no-motion E_RMS: a
+    fit that found no better shape than none (usually too small a budget)."""
+    return [o for o, b in run["best"].items() if o in run["identity"] and b["rms_mm"] > run["identity"][o]["rms_mm"]]
+
+
 def summary(runs: list[dict], objective_names) -> dict:
     """Per state: the number of runs, mean evaluations, and per organ the identity
     E_RMS and the mean, standard deviation (ddof 1; 0 for one run), min and max over
-    runs of the final E_RMS."""
+    runs of the final E_RMS, and ``worse_than_no_motion``: the organs whose mean
+    final E_RMS is above their no-motion E_RMS."""
     out = {}
     for state in dict.fromkeys(r["state"] for r in runs):
         rs = [r for r in runs if r["state"] == state]
@@ -140,7 +156,8 @@ def summary(runs: list[dict], objective_names) -> dict:
                              "rms_mm_std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
                              "rms_mm_min": float(v.min()), "rms_mm_max": float(v.max())}
         out[state] = {"runs": len(rs), "mean_evaluations": float(np.mean([r["evaluations"] for r in rs])),
-                      "organs": organs}
+                      "organs": organs,
+                      "worse_than_no_motion": [o for o, v in organs.items() if v["rms_mm_mean"] > v["identity_rms_mm"]]}
     return out
 
 

@@ -72,6 +72,7 @@ def fov_text(entry: dict) -> str:
 def summary_text(result: dict) -> str:
     """A readable, multi-line summary of a result dict (respfit-fit/2)."""
     from .model.parameters import NAMES
+    from .results import worse_than_no_motion
 
     opt = result["optimizer"]
     organs = list(result["objectives"])
@@ -98,6 +99,10 @@ def summary_text(result: dict) -> str:
             b, i = r["best"][organ], r["identity"][organ]
             lines.append(f"  {organ:<10} {b['rms_mm']:9.3f} {b['mean_mm']:9.3f} {b['hausdorff_mm']:13.3f}"
                          f"   {i['rms_mm']:15.3f}   {fov_text(b)}")
+        worse = worse_than_no_motion(r)
+        if worse:
+            lines.append(f"  WORSE THAN NO MOTION on {', '.join(worse)}: the fit found no better shape in "
+                         f"{r['evaluations']} evaluations; fit again with a larger --budget")
         if r.get("weights_final"):
             lines.append("  final weights: " + ", ".join(f"{o} {r['weights_final'][o]:.4f}" for o in organs
                                                           if o in r["weights_final"]))
@@ -206,7 +211,7 @@ def show(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, bundle: 
                 write_error_map(tmp / state / f"{organ}.ply", surface, d, vmax=vmax)
                 written.append(out_dir / state / f"{organ}.ply")
             r = chosen[state]
-            render_error_maps(tmp / state / "error_maps.png", before_after_panels(before, after, organs),
+            render_error_maps(tmp / state / "error_maps.png", before_after_panels(before, after, organs, r),
                               ncols=len(organs), vmax=vmax,
                               title=f"{state}: run {r['run'] + 1} (seed {r['seed']}), {result['optimizer']['name']}")
             written.append(out_dir / state / "error_maps.png")

@@ -111,9 +111,43 @@ def test_interrupted_fit_resumes_to_the_uninterrupted_result(adaptive_result, to
     with pytest.raises(InputError, match="an interrupted fit has checkpoints.*--resume"):
         fit(toy_bundle.path, output=out, optimizer=get_optimizer("adaptive-ea", **SMALL),
             plan=FitPlan(budget=BUDGET, seed=3), workers=1)
+    from respfit.optimizers import load_checkpoint
+
+    before = load_checkpoint(checkpoint_dir(out) / "exhale-run00.pkl").elapsed_s  # the interrupted session's time
+    assert before > 0
     resumed = resume_fit(out, workers=1, seed=3)  # the options come from the checkpoints
     assert resumed["runs"][0]["best_vector"] == full["runs"][0]["best_vector"]
     assert resumed["runs"][0]["history"] == full["runs"][0]["history"]
+    assert resumed["runs"][0]["wall_time_s"] >= round(before, 3)  # every session's time, not the last one's
+    assert all(len(line) <= 80 for line in seen), seen  # progress fits an 80-column terminal
+
+
+def test_a_resumed_fit_keeps_the_bundle_path_as_given(toy_bundle, tmp_path, monkeypatch):
+    import shutil
+
+    shutil.copytree(toy_bundle.path, tmp_path / "bundle")
+    monkeypatch.chdir(tmp_path)
+
+    def stop(line):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit("bundle", output="cut.json", optimizer=get_optimizer("adaptive-ea", **SMALL), plan=FitPlan(budget=BUDGET),
+            workers=1, progress=stop)
+    resumed = resume_fit("cut.json", workers=1)
+    assert resumed["runs"][0]["problem"]["bundle"] == "bundle"  # not made absolute by the resume
+
+
+def test_a_fit_worse_than_no_motion_is_flagged(toy_bundle, tmp_path, capsys):
+    assert main(["fit", str(toy_bundle.path), "--budget", "1", "--workers", "1", "-o", str(tmp_path / "one.json")]) == 0
+    captured = capsys.readouterr()
+    result = load_result(tmp_path / "one.json")
+    worse = result["summary"]["exhale"]["worse_than_no_motion"]
+    assert worse  # one random candidate: worse than no motion on the toy patient
+    assert "WORSE than no motion" in captured.out and "larger --budget" in captured.out
+    assert "worse than no motion" in captured.err  # and the log warns
+    assert main(["show", str(tmp_path / "one.json"), "-o", str(tmp_path / "rep")]) == 0
+    assert "WORSE THAN NO MOTION" in capsys.readouterr().out
 
 
 @pytest.mark.slow

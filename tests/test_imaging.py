@@ -61,3 +61,20 @@ def test_a_4d_phase_is_named_by_the_users_file_and_phase_and_read_from_its_stage
     single = tmp_path / "inhale.nii.gz"
     sitk.WriteImage(sitk_image(geometry, phases[0]), str(single))
     assert scan_inputs([single])[0].where == str(single)
+
+
+def test_an_empty_or_unreadable_file_is_said_in_plain_words(tmp_path):
+    import pytest
+
+    from respfit.errors import InputError
+
+    empty = tmp_path / "inhale.nii.gz"
+    empty.write_bytes(b"")
+    with pytest.raises(InputError, match=r"inhale.nii.gz: is empty \(0 bytes\); give a label volume"):
+        scan_inputs([empty])
+    junk = tmp_path / "notes.txt"
+    junk.write_text("not an image")
+    with pytest.raises(InputError, match="notes.txt: cannot be read as an image \\(no image reader recognises its "
+                                         "format\\)") as err:
+        scan_inputs([junk])
+    assert "ImageIO" not in str(err.value)

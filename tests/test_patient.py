@@ -61,3 +61,13 @@ def test_the_field_of_view_and_the_label_map_are_recorded(ribless_exhale):
         assert box["min"] == list(SMALL.origin)
         assert box["max"] == [o + (n - 1) * d for o, n, d in zip(SMALL.origin, SMALL.size, SMALL.spacing)]
         assert p.border_faces(state, "ribs") == ()  # the toy's ribs lie inside the image
+
+
+def test_a_bundle_without_a_format_version_says_so(toy_bundle, tmp_path):
+    copy = tmp_path / "old"
+    shutil.copytree(toy_bundle.path, copy)
+    manifest = json.loads((copy / "patient.json").read_text())
+    del manifest["format_version"]
+    (copy / "patient.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="records no format version .an early respfit's., and this respfit reads version 1; prepare"):
+        load_patient(copy, verify_hashes=False)

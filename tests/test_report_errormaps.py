@@ -45,10 +45,14 @@ def test_rendered_maps_share_one_scale_and_show_the_colours(tmp_path):
     small, big = sphere(30.0), sphere(40.0)
     before = {"diaphragm": (small, np.full(len(small.vertices), 6.0)), "liver": (big, np.full(len(big.vertices), 6.0))}
     after = {"diaphragm": (small, np.zeros(len(small.vertices))), "liver": (big, np.zeros(len(big.vertices)))}
-    panels = before_after_panels(before, after, ["diaphragm", "liver"])
+    run = {"identity": {"diaphragm": {"rms_mm": 6.04}, "liver": {"rms_mm": 5.96}},
+           "best": {"diaphragm": {"rms_mm": 0.01}, "liver": {"rms_mm": 0.02}}}
+    panels = before_after_panels(before, after, ["diaphragm", "liver"], run)
     assert [p.title.split("\n")[0] for p in panels] == ["diaphragm, no motion", "liver, no motion",
                                                         "diaphragm, fitted", "liver, fitted"]
-    assert "vertex RMS 6.00 mm" in panels[0].title
+    # the titles say the run's E_RMS, as the summary does (not a plain mean over vertices)
+    assert [p.title.split("\n")[1] for p in panels] == ["E_RMS 6.04 mm", "E_RMS 5.96 mm", "E_RMS 0.01 mm",
+                                                        "E_RMS 0.02 mm"]
     assert shared_vmax(panels) == 6.0
     vmax = render_error_maps(tmp_path / "maps.png", panels, ncols=2, title="patient")
     assert vmax == 6.0

@@ -315,3 +315,14 @@ def test_the_pool_of_all_problems_finds_what_it_should(study):
         nm = rows[(organ, "nelder-mead")]  # one run per problem: 3 values in its pool
         assert nm["n"] == "3" and nm["test"] == "mann-whitney-u"
     assert "Over all problems" in page.read_text()
+
+
+def test_the_bar_legend_covers_no_bar_and_the_diamonds_leave_the_frame_alone():
+    summary = {(p, m): {"rms_mm": {"liver": 2.0 + i}, "std_mm": {"liver": 0.5}, "evaluations": 20000}
+               for p in ("A", "B") for i, m in enumerate(("adaptive-ea", "basic-ga", "cma", "random-search"))}
+    fig = bar_figure(summary, "liver", ["A", "B"], ["adaptive-ea", "basic-ga", "cma", "random-search"])
+    fig.canvas.draw()
+    ax, ev_ax = fig.axes
+    legend = fig.legends[0].get_window_extent()
+    assert not legend.overlaps(ax.get_window_extent())  # below the axes: no bar, no error bar under it
+    assert ev_ax.get_ylim()[1] > 1.05 * 20000  # the diamonds at the budget sit below the top frame

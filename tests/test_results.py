@@ -8,7 +8,8 @@ from types import SimpleNamespace
 import pytest
 
 from respfit.errors import InputError
-from respfit.results import best_run, format_info, history_entry, load_result, pick_run, progress_text
+from respfit.results import (best_run, format_info, history_entry, load_result, pick_run, progress_details,
+                             progress_text)
 
 NAMES = ("diaphragm", "liver")
 
@@ -39,9 +40,10 @@ def test_format_info_accepts_every_form_info_may_take(info, text):
     assert format_info(info) == text
 
 
-def test_progress_text_names_each_organ():
-    text = progress_text(record(info={"sigma": 0.05}), NAMES)
-    assert text == "gen 2: 40 evaluations, best E_RMS diaphragm 1.000 mm, liver 2.000 mm; sigma 0.05"
+def test_progress_text_names_each_organ_and_the_details_hold_the_rest():
+    text = progress_text(record(info={"sigma": 0.05}), NAMES, 20000)
+    assert text == "40/20000 evals, diaphragm 1.00, liver 2.00 mm"
+    assert progress_details(record(info={"sigma": 0.05})) == "gen 2: sigma 0.05"
 
 
 def _run(state, k, fitness, errors):

@@ -32,8 +32,10 @@ COMMANDS = ("demo", "phantom", "prepare", "simulate", "evaluate", "fit", "study"
 
 
 def _add_common(parser: argparse.ArgumentParser, *, default) -> None:
-    """--debug and --quiet, accepted before or after the subcommand."""
+    """--debug, --verbose and --quiet, accepted before or after the subcommand."""
     parser.add_argument("--debug", action="store_true", default=default, help="show full tracebacks and debug logging")
+    parser.add_argument("-v", "--verbose", action="store_true", default=default,
+                        help="more detail: the optimiser's statistics in progress lines, wide tables")
     parser.add_argument("-q", "--quiet", action="store_true", default=default,
                         help="only warnings and errors: no progress, no summaries")
 
@@ -66,8 +68,8 @@ class _StderrHandler(logging.StreamHandler):
         pass
 
 
-def _configure_logging(*, debug: bool, quiet: bool) -> None:
-    level = logging.DEBUG if debug else logging.WARNING if quiet else logging.INFO
+def _configure_logging(*, debug: bool, quiet: bool, verbose: bool = False) -> None:
+    level = logging.DEBUG if debug or verbose else logging.WARNING if quiet else logging.INFO
     handler = _StderrHandler()
     handler.setFormatter(logging.Formatter("%(message)s"))
     root = logging.getLogger("respfit")
@@ -129,7 +131,7 @@ def _main(argv: list[str] | None) -> int:
     if args.command is None:
         parser.print_help(sys.stderr)
         return 2
-    _configure_logging(debug=args.debug, quiet=args.quiet)
+    _configure_logging(debug=args.debug, quiet=args.quiet, verbose=args.verbose)
     from . import _common
 
     _common.QUIET = bool(args.quiet)

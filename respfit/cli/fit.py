@@ -77,7 +77,12 @@ def run(args) -> int:
         for organ in names:
             o = s["organs"][organ]
             spread = f" +- {o['rms_mm_std']:.3f}" if s["runs"] > 1 else ""
-            say(f"  {organ:<10} E_RMS {o['rms_mm_mean']:.3f}{spread} mm   (no motion: {o['identity_rms_mm']:.3f} mm)")
+            worse = "  WORSE than no motion" if organ in s.get("worse_than_no_motion", ()) else ""
+            say(f"  {organ:<10} E_RMS {o['rms_mm_mean']:.3f}{spread} mm   (no motion: {o['identity_rms_mm']:.3f} mm)"
+                f"{worse}")
+        if s.get("worse_than_no_motion"):
+            say(f"  the fit found no better shape than no motion for {', '.join(s['worse_than_no_motion'])}: "
+                "fit again with a larger --budget")
     say(f"result: {output}" + (f", {args.csv}" if args.csv else ""))
     return 0
 

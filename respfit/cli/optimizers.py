@@ -29,6 +29,12 @@ def _table(rows: list[list[str]], header: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _clip(text: str, width: int) -> str:
+    """``text`` cut to ``width`` characters, with an ellipsis where it was cut."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= width else text[: max(width - 3, 0)].rstrip() + "..."
+
+
 def _detail(info) -> str:
     out = [f"{info.name}  ({info.package} {info.version}, {info.target})", f"status: {info.status}"]
     if info.reason:
@@ -75,14 +81,19 @@ def run(args) -> int:
         print(json.dumps([i.to_dict() for i in infos], indent=2, default=str))
     elif args.name:
         print("\n\n".join(_detail(i) for i in infos))
-    else:
-        rows = []
-        for i in infos:
-            settings = ", ".join(s.name for s in i.settings)
-            rows.append([i.name, f"{i.package} {i.version}", i.status, _flags(i),
-                         i.summary if i.status == "ok" else i.reason, settings])
+    elif args.verbose:
+        rows = [[i.name, f"{i.package} {i.version}", i.status, _flags(i), i.summary if i.status == "ok" else i.reason,
+                 ", ".join(s.name for s in i.settings)] for i in infos]
         print(_table(rows, ["name", "package", "status", "capabilities", "summary / reason", "settings"]))
-        print("\ncapabilities: batch (asks for many candidates at once), det (result does not depend on the "
-              "seed),\nadaptive (given the adaptive weighting; otherwise the plain weighted sum), multi "
-              "(searches the raw\nobjectives, reports a compromise). `respfit optimizers NAME` shows one in full.")
+    else:
+        rows = [[i.name, f"{i.package} {i.version}", _flags(i) if i.status == "ok" else i.status] for i in infos]
+        header = ["name", "package", "capabilities"]
+        used = sum(max(len(r[k]) for r in [header, *rows]) + 2 for k in range(3))  # the summary gets what is left
+        for row, i in zip(rows, infos):
+            row.append(_clip(i.summary if i.status == "ok" else f"not loaded: {i.reason}", max(80 - used, 20)))
+        print(_table(rows, header + ["summary"]))
+        print("\ncapabilities: batch (asks for many candidates at once), det (result does not\n"
+              "depend on the seed), adaptive (given the adaptive weighting; otherwise the plain\n"
+              "weighted sum), multi (searches the raw objectives, reports a compromise).\n"
+              "`respfit optimizers NAME` shows one in full; -v lists every summary and setting.")
     return 0 if all(i.status == "ok" for i in infos) or not args.name else 1

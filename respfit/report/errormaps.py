@@ -221,16 +221,16 @@ def run_error_maps(run: dict, *, bundle: str | os.PathLike | None = None, source
             close()
 
 
-def before_after_panels(before: dict, after: dict, organs) -> list[MapPanel]:
+def before_after_panels(before: dict, after: dict, organs, run: dict) -> list[MapPanel]:
     """Panels for :func:`render_error_maps` with ``ncols=len(organs)``: the first row
-    before (no motion), the second after the fit, one column per organ; each title
-    holds the organ and its RMS of the vertex distances."""
+    before (no motion), the second after the fit, one column per organ. Each title
+    holds the organ and the E_RMS the run record reports (``run``: its ``identity``
+    and ``best`` errors; the area-weighted RMS of the summary, not a plain mean over
+    vertices), so figure and summary agree; the colours are the vertex distances."""
     panels = []
-    for label, maps in (("no motion", before), ("fitted", after)):
+    for label, maps, errors in (("no motion", before, run["identity"]), ("fitted", after, run["best"])):
         for organ in organs:
             surface, d = maps[organ]
-            d = np.asarray(d, dtype=np.float64)
-            kept = d[~np.isnan(d)]  # NaN: left out by the field-of-view rule
-            rms = float(np.sqrt(np.mean(kept * kept))) if len(kept) else 0.0
-            panels.append(MapPanel(surface, d, f"{organ}, {label}\nvertex RMS {rms:.2f} mm"))
+            panels.append(MapPanel(surface, np.asarray(d, dtype=np.float64),
+                                   f"{organ}, {label}\nE_RMS {errors[organ]['rms_mm']:.2f} mm"))
     return panels

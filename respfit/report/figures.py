@@ -260,13 +260,17 @@ def bar_figure(summary: dict, organ: str, patients, methods, *, title: str = "")
     ax.set_ylabel(f"{organ} final E_RMS (mm), mean and std")
     ax.set_ylim(bottom=0)
     ev_ax.set_ylabel("mean evaluations (diamonds)")
-    ev_ax.set_ylim(bottom=0)
+    top = max((v[2] for v in data.values()), default=1.0)
+    ev_ax.set_ylim(0, 1.12 * top)  # headroom: a diamond at the budget sits below the frame, not on it
     ax.grid(axis="y", alpha=0.3)
     handles, labels = ax.get_legend_handles_labels()
     h2, l2 = ev_ax.get_legend_handles_labels()
-    ax.legend(handles + h2, labels + l2, fontsize=7, loc="upper left", ncol=2)
+    # the legend below the axes, never over a bar or an error bar
+    fig.legend(handles + h2, labels + l2, fontsize=7, loc="lower center", ncol=min(len(labels) + len(l2), 6),
+               frameon=False)
     ax.set_title(title or f"{organ}: final E_RMS per patient and method", fontsize=10)
-    fig.tight_layout()
+    rows = -(-(len(labels) + len(l2)) // 6)
+    fig.tight_layout(rect=(0, 0.06 * rows + 0.02, 1, 1))
     fig.respfit_data = data
     return fig
 

@@ -137,7 +137,7 @@ def error_map_figures(ctx: ReportContext):
             ctx.notes.append(f"error maps of {patient} not drawn: {exc}")
             log.warning("error maps of %s not drawn: %s", patient, exc)
             continue
-        panels = before_after_panels(before, after, ctx.organs)
+        panels = before_after_panels(before, after, ctx.organs, study.record(run))
 
         def render(path, panels=panels, run=run):
             vmax = render_error_maps(path, panels, ncols=len(ctx.organs),
