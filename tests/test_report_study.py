@@ -73,7 +73,7 @@ def read_stats(folder):
 def test_report_writes_valid_figures(study):
     folder, page = study
     assert page == folder / "report.html"
-    figures = sorted((folder / "figures").iterdir())
+    figures = sorted(f for f in (folder / "figures").iterdir() if f.suffix == ".png")
     names = [f.name for f in figures]
     assert "bars_diaphragm.png" in names and "bars_liver.png" in names
     assert sum(n.startswith("convergence_") for n in names) == 3
@@ -83,6 +83,20 @@ def test_report_writes_valid_figures(study):
         (w, h), size = png_size(f)
         assert w >= 400 and h >= 300 and size > 10_000, (f.name, w, h, size)
     assert not [p for p in folder.iterdir() if p.name.startswith(".")]  # no partial folders left
+
+
+def test_the_report_links_a_3d_view_of_every_problem_with_each_run(study):
+    folder, page = study
+    text = page.read_text(encoding="utf-8")
+    links = re.findall(r'href="(figures/views/[^"]+/index.html)"', text)
+    assert len(links) == 3  # one per problem (patient, state)
+    shared = folder / "figures" / "views" / "vendor" / "three.min.js"
+    assert shared.is_file()  # one copy of three.js for every view
+    for link in links:
+        view = (folder / html.unescape(link)).parent
+        data = (view / "view-data.js").read_text(encoding="utf-8")
+        assert data.count('"name": "adaptive-ea seed') + data.count('"name":"adaptive-ea seed') == len(SEEDS)
+        assert '<script src="../vendor/three.min.js">' in (view / "index.html").read_text(encoding="utf-8")
 
 
 def test_statistics_find_the_known_differences(study):
@@ -148,7 +162,7 @@ def test_report_page_is_escaped_and_references_existing_figures(study):
     s = read_study(folder)
     assert f"{len(s.runs)} runs" in text and "respfit " in text and "UTC" in text
     srcs = re.findall(r'<img src="([^"]+)"', text)
-    assert len(srcs) == len(list((folder / "figures").iterdir())) == 7
+    assert len(srcs) == len([f for f in (folder / "figures").iterdir() if f.suffix == ".png"]) == 7
     for src in srcs:
         assert not src.startswith("/") and (folder / html.unescape(src)).is_file()
     assert "Holm" in text and "mann-whitney-u" in text and "wilcoxon-one-sample" in text
@@ -326,3 +340,20 @@ def test_the_bar_legend_covers_no_bar_and_the_diamonds_leave_the_frame_alone():
     legend = fig.legends[0].get_window_extent()
     assert not legend.overlaps(ax.get_window_extent())  # below the axes: no bar, no error bar under it
     assert ev_ax.get_ylim()[1] > 1.05 * 20000  # the diamonds at the budget sit below the top frame
+
+
+def test_a_study_view_renders_in_a_real_browser(study):
+    from browser import chromium_path, open_page
+
+    if chromium_path() is None:
+        pytest.skip("no Chromium on this machine (apt-get install chromium; .ci/run installs it)")
+    folder, page = study
+    link = re.findall(r'href="(figures/views/[^"]+/index.html)"', page.read_text(encoding="utf-8"))[0]
+    with open_page((folder / html.unescape(link)).as_uri()) as view:
+        assert view.wait_for("window.respfitViewer && (window.respfitViewer.ready || "
+                             "window.respfitViewer.errors.length > 0)")
+        assert view.evaluate("window.respfitViewer.errors") == []
+        runs = view.evaluate("Array.from(document.querySelectorAll('#view-state option')).map(o => o.textContent)")
+        assert sum(r.startswith("basic-ga seed") for r in runs) == len(SEEDS)  # every run can be chosen
+        problems = [p for p in view.problems if "GL Driver Message" not in p]
+        assert problems == []

@@ -3,7 +3,7 @@ from the report's sections (:data:`respfit.report.sections.SECTIONS`)."""
 
 from __future__ import annotations
 
-from .markup import STYLE, escape, figures_html
+from .markup import STYLE, escape, figures_html, links_html
 from . import sections
 from .sections import ReportContext
 
@@ -22,7 +22,7 @@ def study_page(*, name: str, date: str, version: str, ctx: ReportContext, figure
              f"(optimiser class declares adaptive fitness): {escape(', '.join(ctx.adaptive) or 'none')}.</p>"]
     parts += [f'<p class="note">{escape(note)}</p>' for note in ctx.notes]
     for section in sections.SECTIONS:
-        drawn = figures.get(section.key, [])
+        drawn = figures.get(section.key, [])  # figures drawn, or pages written (section.files)
         body = section.body(ctx) if section.body is not None else ""
         if section.optional and not drawn and not body:
             continue
@@ -30,6 +30,8 @@ def study_page(*, name: str, date: str, version: str, ctx: ReportContext, figure
         parts.append(section.intro_html(ctx))
         if section.figures is not None:
             parts.append(figures_html(drawn) or (f"<p>{escape(section.empty)}</p>" if section.empty else ""))
+        elif section.files is not None:
+            parts.append(links_html(drawn) or (f"<p>{escape(section.empty)}</p>" if section.empty else ""))
         if body:
             parts.append(body)
     parts.append("</body></html>\n")

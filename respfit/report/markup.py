@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import html
 import math
+import re
 
-__all__ = ["STYLE", "escape", "num", "p_value", "table", "figures_html"]
+__all__ = ["STYLE", "escape", "num", "p_value", "table", "figures_html", "links_html", "slug"]
 
 STYLE = """
 body { font-family: sans-serif; margin: 2em auto; max-width: 80em; color: #222; }
@@ -60,3 +61,15 @@ def figures_html(items) -> str:
     """``[(relative src, caption), ...]`` -> figure elements."""
     return "\n".join(f'<figure><img src="{escape(src)}" alt="{escape(caption)}"><figcaption>{escape(caption)}</figcaption>'
                      "</figure>" for src, caption in items)
+
+
+def links_html(items) -> str:
+    """``[(relative href, text), ...]`` -> a list of links."""
+    if not items:
+        return ""
+    return "<ul>" + "".join(f'<li><a href="{escape(href)}">{escape(text)}</a></li>' for href, text in items) + "</ul>"
+
+
+def slug(text: str) -> str:
+    """``text`` as a safe, readable file name part."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", str(text)).strip("_") or "x"

@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
 from ..errors import RespfitError
-from .markup import num, p_value, table
+import numpy as np
+
+from .markup import num, p_value, slug, table
 from .statistics import ALPHA
 
 log = logging.getLogger("respfit.report")
@@ -58,6 +60,8 @@ class Figure:
 class Section:
     """One heading of the report. ``intro``: a paragraph (text, or a function of the
     context; HTML). ``figures``: ``ctx -> iterable of Figure`` (drawn into figures/).
+    ``files``: ``(ctx, folder) -> iterable of (path relative to folder, link text)``:
+    pages of their own written into the figures folder and linked from the report.
     ``body``: ``ctx -> HTML`` after the figures (tables). ``level``: the heading level.
     ``optional``: left out of the page when it has no figures and no body. ``empty``:
     the text shown when it has figures to draw but drew none."""
@@ -66,6 +70,7 @@ class Section:
     title: str
     intro: str | Callable = ""
     figures: Callable[[ReportContext], Iterator[Figure]] | None = None
+    files: Callable | None = None
     body: Callable[[ReportContext], str] | None = None
     level: int = 2
     optional: bool = False
@@ -146,6 +151,59 @@ def error_map_figures(ctx: ReportContext):
 
         yield Figure(("error_maps", patient), render,
                      f"{patient}, state {run.state}, run {run.run_id} ({run.optimizer}, seed {run.seed})")
+
+
+def _run_maps(ctx: ReportContext, records: list) -> list:
+    """``(before, after)`` error maps of each run record of one problem: the problem
+    rebuilt once from the first run's spec (the maps do not depend on the weighting),
+    or ``ctx.error_maps`` per run when the caller gives one."""
+    if ctx.error_maps is not None:
+        return [ctx.error_maps(r, source=r["_result"].get("_path", "run")) for r in records]
+    import numpy as np
+
+    from ..problem import ProblemSpec, build_problem
+
+    problem = build_problem(ProblemSpec.from_dict(records[0]["problem"], source="study run"))
+    before = problem.error_surfaces(None)
+    return [(before, problem.error_surfaces(np.asarray(r["best_vector"], dtype=np.float64))) for r in records]
+
+
+def view_pages(ctx: ReportContext, folder):
+    """One 3D view per problem (patient, state), in ``folder/views/``: every run's fitted
+    surfaces, chosen by method and seed, coloured by their error or the no-motion error
+    (the view of ``respfit show``, :mod:`respfit.report.viewer`). Yields (link, text)."""
+    from .viewer import view_data, write_assets, write_index
+
+    if not ctx.maps:
+        return
+    study = ctx.study
+    views = folder / "views"
+    write_assets(views)
+    for patient in study.patients:
+        for state in study.states(patient):
+            runs = [r for r in study.runs if r.patient == patient and r.state == state]
+            records = [study.record(r) for r in runs]
+            try:
+                maps = _run_maps(ctx, records)
+            except RespfitError as exc:  # e.g. a missing bundle: the rest of the report stands
+                ctx.notes.append(f"3D view of {patient} {state} not drawn: {exc}")
+                log.warning("3D view of %s %s not drawn: %s", patient, state, exc)
+                continue
+            before = maps[0][0]
+            states = [(f"{r.optimizer} seed {r.seed}", (k + 1) / (len(runs) + 1),
+                       {o: (after[o][0].vertices, after[o][1], before[o][1]) for o in ctx.organs})
+                      for k, (r, (_, after)) in enumerate(zip(runs, maps))]
+            vmax = max(float(np.nanmax(d, initial=0.0)) for _, _, per in states for o in ctx.organs
+                       for d in per[o][1:])
+            view = view_data(organs=ctx.organs, reference="no motion", surfaces={o: before[o][0] for o in ctx.organs},
+                             states=states, vmax=vmax)
+            page = slug(f"{patient}__{state}")
+            lines = [f"{r.optimizer} seed {r.seed}: " + ", ".join(f"{o} {r.rms_mm[o]:.3f} mm" for o in ctx.organs)
+                     for r in runs]
+            write_index(views / page, title=f"{study.name}: {patient} {state}", view=view, figures=[],
+                        summary="final E_RMS per run (choose the run with 'state'):\n" + "\n".join(lines),
+                        assets="../")
+            yield f"views/{page}/index.html", f"{patient}, {state}: {len(runs)} runs ({', '.join(study.methods)})"
 
 
 # ------------------------------------------------------------------ tables
@@ -257,6 +315,9 @@ SECTIONS: tuple[Section, ...] = (
             "mutation sigma of the generation's individuals (unit-cube units, log scale) against generations; "
             "line: the median over runs and states of each generation's median sigma; band: the medians of its "
             "10% and 90% quantiles.", figures=sigma_figures, optional=True),
+    Section("views", "3D views",
+            "Per problem, every run's fitted surfaces in the browser (rotate, zoom, organs on and off, colour by "
+            "the fitted or the no-motion error); choose a run by method and seed.", files=view_pages, optional=True),
     Section("maps", "Error maps",
             "Per patient: the state with the largest no-motion error (summed over organs) and its run with the "
             "lowest final E_RMS summed over organs (over all methods and seeds). Each vertex's distance to the "

@@ -50,6 +50,7 @@ from typing import Callable
 import numpy as np
 
 from .._io import atomic_directory, atomic_write_text
+from .markup import slug
 from ..errors import InputError, RespfitError
 # runs.csv's columns, as the study writes them: the fixed leading ones, each organ's, then result
 from ..study.table import FIXED_COLUMNS as RUN_COLUMNS
@@ -281,10 +282,6 @@ def adaptive_methods(study: Study) -> list:
     return out
 
 
-def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", str(text)).strip("_") or "x"
-
-
 class _Names:
     """Unique file names in one folder, readable and safe."""
 
@@ -292,7 +289,7 @@ class _Names:
         self.used = set()
 
     def __call__(self, *parts: str, ext: str = ".png") -> str:
-        base = "_".join(_slug(p) for p in parts)
+        base = "_".join(slug(p) for p in parts)
         name, k = base + ext, 1
         while name in self.used:
             k += 1
@@ -336,6 +333,8 @@ def write_study_report(study_dir: str | os.PathLike, *, maps: bool = True,
     with atomic_directory(directory / "figures", force=True, protect=[directory / "runs.csv"]) as tmp:
         figures = {}
         for section in sections.SECTIONS:
+            if section.files is not None:  # pages of their own (e.g. 3D views), linked from the report
+                figures[section.key] = [("figures/" + href, text) for href, text in section.files(ctx, tmp)]
             if section.figures is None:
                 continue
             drawn = figures.setdefault(section.key, [])

@@ -90,40 +90,52 @@ figure {{ margin: 1em 0; }} figure img {{ max-width: 100%; }}
 <p>Drag to rotate, wheel to zoom, right-drag to pan. Error colours: blue 0 mm to red {vmax:.1f} mm
 (distance of each vertex to the segmented surface; grey: left out, beyond the image's border).
 Seen from the front of the patient (anterior), superior up.</p>
-<h2>Accuracy of the warped labels</h2>
 {overlap}
 <h2>Summary</h2>
 <pre>{summary}</pre>
-<h2>Plots</h2>
 {figures}
-<script src="vendor/three.min.js"></script>
+<script src="{assets}vendor/three.min.js"></script>
 <script src="view-data.js"></script>
-<script src="viewer.js"></script>
+<script src="{assets}viewer.js"></script>
 </body>
 </html>
 """
 
 
-def write_index(folder: str | os.PathLike, *, title: str, summary: str, figures, view: dict | None,
-                overlap: str) -> list[Path]:
-    """Write index.html and the view's files into ``folder``; ``figures``: ``[(caption,
-    path relative to folder)]``; ``view``: :func:`view_data` (None: no 3D view);
-    ``overlap``: the Dice / HD95 text (or how to get it). Returns the files written."""
-    from ..._io import atomic_write_text
-
+def write_assets(folder: str | os.PathLike) -> list[Path]:
+    """Copy the view's script and the vendored three.js (with its licence) into
+    ``folder``; returns the files written."""
     folder = Path(folder)
     written = []
     for name in FILES:
         (folder / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(ASSETS / name, folder / name)
         written.append(folder / name)
+    return written
+
+
+def write_index(folder: str | os.PathLike, *, title: str, summary: str, figures, view: dict | None,
+                overlap: str = "", assets: str | None = None) -> list[Path]:
+    """Write index.html and the view's files into ``folder``; ``figures``: ``[(caption,
+    path relative to folder)]``; ``view``: :func:`view_data` (None: no 3D view);
+    ``overlap``: the Dice / HD95 text (or how to get it; empty: no such section);
+    ``assets``: the relative folder that already holds :func:`write_assets`' files
+    (e.g. ``"../"``, several pages sharing one copy; None: copied into ``folder``).
+    Returns the files written."""
+    from ..._io import atomic_write_text
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    written = write_assets(folder) if assets is None else []
     data = json.dumps(view, separators=(",", ":"), allow_nan=False) if view is not None else "null"
     atomic_write_text(folder / "view-data.js", f"window.RESPFIT_VIEW = {data};\n")
     written.append(folder / "view-data.js")
     figs = "\n".join(f'<figure><img src="{html.escape(p)}" alt="{html.escape(c)}"><figcaption>{html.escape(c)}'
                      f"</figcaption></figure>" for c, p in figures)
-    page = _PAGE.format(title=html.escape(title), summary=html.escape(summary), figures=figs,
-                        overlap=f"<pre>{html.escape(overlap)}</pre>", vmax=(view or {}).get("vmax", 0.0))
+    page = _PAGE.format(title=html.escape(title), summary=html.escape(summary),
+                        figures=f"<h2>Plots</h2>\n{figs}" if figs else "",
+                        overlap=f"<h2>Accuracy of the warped labels</h2>\n<pre>{html.escape(overlap)}</pre>"
+                        if overlap else "", vmax=(view or {}).get("vmax", 0.0), assets=html.escape(assets or ""))
     atomic_write_text(folder / "index.html", page)
     written.append(folder / "index.html")
     return written
