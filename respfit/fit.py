@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Callable
 
 from ._io import atomic_write_json, check_output
 from ._validation import choice, known_keys, whole_number
+from .baseline import rigid_translation
 from ._version import __version__
 from ._lock import OutputLock
 from .checkpoints import CheckpointStore, checkpoint_dir, read_header
@@ -310,13 +311,14 @@ def _fit_states(patient, states, terms, header, *, output, problem, name, settin
                                     evaluator=evaluator)
             result["objectives"] = list(rp.objective_names)
             identity = rp.identity_report()
+            rigid = rigid_translation(rp)  # the baseline beside no motion
             for r in range(plan.runs):
                 key = RunKey(state, r, plan.seed + r)
                 record = store.finished(key.slug) if if_exists == "resume" else None
                 if record is not None:
                     log.info("%s: finished before, kept", key.slug)
                 else:
-                    record = _run_one(key, rp, identity, store, optimizer=name, settings=settings,
+                    record = _run_one(key, rp, identity, rigid, store, optimizer=name, settings=settings,
                                       budget=terms[state]["budget"], runs_total=plan.runs,
                                       resume=if_exists == "resume", progress=progress)
                     store.save_finished(key.slug, record)
@@ -352,7 +354,7 @@ def _problem_terms(opt_cls, problem, states, plan: FitPlan) -> dict:
     return out
 
 
-def _run_one(key: RunKey, problem, identity: dict, store: CheckpointStore, *, optimizer, settings, budget,
+def _run_one(key: RunKey, problem, identity: dict, rigid: dict, store: CheckpointStore, *, optimizer, settings, budget,
              runs_total, resume, progress) -> dict:
     """One seeded run, from its checkpoint when resuming; its result record."""
     from .optimizers import Checkpoint, get_optimizer, load_checkpoint
@@ -369,6 +371,7 @@ def _run_one(key: RunKey, problem, identity: dict, store: CheckpointStore, *, op
         res = run_opt(get_optimizer(optimizer, **dict(settings or {})), problem, budget=budget, seed=key.seed,
                       callbacks=callbacks)
     return run_record(state=key.state, run=key.run, seed=key.seed, res=res, problem=problem, identity=identity,
+                      rigid=rigid,
                       wall=res.timing["total"])  # every session of a resumed run
 
 

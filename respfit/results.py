@@ -94,9 +94,12 @@ def named_params(x) -> dict:
             for p, v in zip(PARAMETERS, np.asarray(x, dtype=float))}
 
 
-def run_record(*, state: str, run: int, seed: int, res, problem, identity: dict, wall: float) -> dict:
-    """The record of one finished run: best parameters, per-organ errors at the best and
-    with no motion, the problem spec, the weights and the convergence history."""
+def run_record(*, state: str, run: int, seed: int, res, problem, identity: dict, wall: float,
+               rigid: dict | None = None) -> dict:
+    """The record of one finished run: best parameters, per-organ errors at the best,
+    with no motion and with the best rigid translation of each organ
+    (:func:`respfit.baseline.rigid_translation`), the problem spec, the weights and the
+    convergence history."""
     from .model.parameters import near_bounds
 
     names = problem.objective_names
@@ -110,7 +113,7 @@ def run_record(*, state: str, run: int, seed: int, res, problem, identity: dict,
         "objective_time_s": round(float(res.timing.get("objective", 0.0)), 3) if res.timing else None,
         "best_fitness": float(res.fitness), "best_vector": [float(v) for v in res.x],
         "best_params": named_params(res.x),
-        "best": best, "identity": identity, "diagnostics_at_best": diag,
+        "best": best, "identity": identity, "rigid_translation": rigid, "diagnostics_at_best": diag,
         "near_bounds": near_bounds(res.x, problem.space),  # within 1% of a bound: the range, not the data, decided
         "weights_final": None if res.weights is None else by_organ(res.weights, names),
         "history": _monotone(history_entry(r, names) for r in res.history),
@@ -143,16 +146,19 @@ def worse_than_no_motion(run: dict) -> list[str]:
 
 def summary(runs: list[dict], objective_names) -> dict:
     """Per state: the number of runs, mean evaluations, and per organ the identity
-    E_RMS and the mean, standard deviation (ddof 1; 0 for one run), min and max over
-    runs of the final E_RMS, and ``worse_than_no_motion``: the organs whose mean
-    final E_RMS is above their no-motion E_RMS."""
+    E_RMS, the best rigid translation's (``rigid_rms_mm``, None in older results) and
+    the mean, standard deviation (ddof 1; 0 for one run), min and max over runs of the
+    final E_RMS, and ``worse_than_no_motion``: the organs whose mean final E_RMS is
+    above their no-motion E_RMS."""
     out = {}
     for state in dict.fromkeys(r["state"] for r in runs):
         rs = [r for r in runs if r["state"] == state]
         organs = {}
         for organ in objective_names:
             v = np.array([r["best"][organ]["rms_mm"] for r in rs])
-            organs[organ] = {"identity_rms_mm": rs[0]["identity"][organ]["rms_mm"], "rms_mm_mean": float(v.mean()),
+            rigid = (rs[0].get("rigid_translation") or {}).get(organ)
+            organs[organ] = {"identity_rms_mm": rs[0]["identity"][organ]["rms_mm"],
+                             "rigid_rms_mm": None if rigid is None else rigid["rms_mm"], "rms_mm_mean": float(v.mean()),
                              "rms_mm_std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
                              "rms_mm_min": float(v.min()), "rms_mm_max": float(v.max())}
         out[state] = {"runs": len(rs), "mean_evaluations": float(np.mean([r["evaluations"] for r in rs])),

@@ -93,12 +93,16 @@ def summary_text(result: dict) -> str:
         lines.append("")
         lines.append(f"{r['state']} run {r['run'] + 1} (seed {r['seed']}): {r['evaluations']} evaluations, "
                      f"{r['generations']} generations, {r['wall_time_s']:.1f} s, stopped by {r['stop_reason']}")
-        lines.append(f"  {'organ':<10} {'E_RMS mm':>9} {'mean mm':>9} {'Hausdorff mm':>13}   {'no motion E_RMS':>15}"
-                     f"   {'left out':>8}")
+        lines.append(f"  {'organ':<10} {'E_RMS':>7} {'mean':>7} {'Hausdorff':>9} | {'no motion':>9} "
+                     f"{'translation':>11} | {'left out':>8}   (mm)")
+        rigid = r.get("rigid_translation") or {}
         for organ in organs:
             b, i = r["best"][organ], r["identity"][organ]
-            lines.append(f"  {organ:<10} {b['rms_mm']:9.3f} {b['mean_mm']:9.3f} {b['hausdorff_mm']:13.3f}"
-                         f"   {i['rms_mm']:15.3f}   {fov_text(b)}")
+            t = f"{rigid[organ]['rms_mm']:11.3f}" if organ in rigid else f"{'-':>11}"
+            lines.append(f"  {organ:<10} {b['rms_mm']:7.3f} {b['mean_mm']:7.3f} {b['hausdorff_mm']:9.3f} | "
+                         f"{i['rms_mm']:9.3f} {t} | {fov_text(b)}")
+        if rigid:
+            lines.append("  (E_RMS of no motion and of each organ's best rigid translation: the baselines to beat)")
         worse = worse_than_no_motion(r)
         if worse:
             lines.append(f"  WORSE THAN NO MOTION on {', '.join(worse)}: the fit found no better shape in "

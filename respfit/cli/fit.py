@@ -78,7 +78,8 @@ def run(args) -> int:
             o = s["organs"][organ]
             spread = f" +- {o['rms_mm_std']:.3f}" if s["runs"] > 1 else ""
             worse = "  WORSE than no motion" if organ in s.get("worse_than_no_motion", ()) else ""
-            say(f"  {organ:<10} E_RMS {o['rms_mm_mean']:.3f}{spread} mm   (no motion: {o['identity_rms_mm']:.3f} mm)"
+            rigid = "" if o.get("rigid_rms_mm") is None else f", translation {o['rigid_rms_mm']:.3f}"
+            say(f"  {organ:<10} E_RMS {o['rms_mm_mean']:.3f}{spread} mm (no motion {o['identity_rms_mm']:.3f}{rigid})"
                 f"{worse}")
         if s.get("worse_than_no_motion"):
             say(f"  the fit found no better shape than no motion for {', '.join(s['worse_than_no_motion'])}: "
