@@ -292,10 +292,12 @@ def test_totalsegmentator_style_labels_derive_a_diaphragm(tmp_path):
     from respfit.meshing.diaphragm import derive_diaphragm
 
     lung, liver = ts == 14, ts == 5
-    sheet = derive_diaphragm(lung, liver, SMALL.spacing[::-1], thickness_mm=5.0)
+    sheet = derive_diaphragm(lung, liver, SMALL, thickness_mm=5.0).label_mask
     true_sheet = toy_patient() == 2
-    near_true = ndi.binary_dilation(true_sheet)
-    assert (sheet & near_true).sum() > 0.95 * sheet.sum()  # the sheet is where the diaphragm was
+    # the sheet is where the diaphragm was: within a voxel where lung and liver meet across
+    # it, within two where they part (the sheet lies midway, and is the full 5 mm thick)
+    assert (sheet & ndi.binary_dilation(true_sheet)).sum() > 0.9 * sheet.sum()
+    assert (sheet & ndi.binary_dilation(true_sheet, iterations=2)).sum() > 0.99 * sheet.sum()
     # and covers the diaphragm wherever the liver lies under it (within 2 voxels)
     over_liver = true_sheet & ndi.binary_dilation(liver, iterations=3)
     assert (sheet & over_liver).sum() > 0.8 * over_liver.sum()
@@ -670,7 +672,7 @@ def rib_grid() -> ImageGeometry:
 
 def rib_pieces(thin: bool, thick: bool = True) -> np.ndarray:
     """(z, y, x) uint8 ribs (3): a thick bar, and a line one voxel across lying between
-    the contouring grid's samples (too thin to contour)."""
+    the contouring grid's samples (lost on the shared, subsampled grid)."""
     labels = np.zeros((20, 40, 40), np.uint8)
     if thick:
         labels[5:15, 5:15, 5:15] = 3
@@ -679,23 +681,26 @@ def rib_pieces(thin: bool, thick: bool = True) -> np.ndarray:
     return labels
 
 
-def test_a_rib_piece_too_thin_to_contour_is_dropped_and_recorded(tmp_path):
+def test_a_rib_piece_too_thin_for_the_shared_grid_is_contoured_on_its_own(tmp_path):
     mask = rib_pieces(thin=True).astype(bool)
-    raw, thin, used = surf.marching_cubes_pieces(mask, rib_grid())
-    assert thin == [60.0] and used == {"0.8": 1}
+    raw, used = surf.marching_cubes_pieces(mask, rib_grid())
+    assert used == {"0.8": 1, "0.5 (own grid)": 1}
+    assert surf.count_components(raw) == 2
+    line = raw.vertices[raw.vertices[:, 0] > 20]
+    assert np.allclose(line[:, :2].mean(axis=0), [28.0, 28.0], atol=0.2)  # where the line is
     path = write_labels(tmp_path / "inhale.nii.gz", rib_pieces(thin=True), rib_grid())
     p = prepare([path], tmp_path / "b", organs=["ribs"], workers=1)
-    components = p.mesh_info("inhale", "ribs")["components"]
-    assert components["kept"] == 1 and components["dropped_thin"] == 1
-    assert components["dropped_thin_volume_mm3"] == [60.0]
-    assert any("1 piece(s) too thin to contour were left out" in w for w in p.warnings)
+    info = p.mesh_info("inhale", "ribs")
+    assert info["components"]["kept"] == 2 and info["components"]["dropped"] == 0
+    assert info["closed"] and info["manifold"] and info["border_faces"] == ["z_min", "z_max"]  # the line's ends
+    assert not any("left out" in w for w in p.warnings)
 
 
 def test_a_thin_rib_is_contoured_with_less_blur_rather_than_lost():
     labels = np.zeros((20, 40, 40), bool)
     labels[8, 10:30, 10:30] = True  # a plate one slice thick: erased by the default blur
-    _, thin, used = surf.marching_cubes_pieces(labels, rib_grid())
-    assert thin == [] and used == {"0.5": 1}
+    _, used = surf.marching_cubes_pieces(labels, rib_grid())
+    assert used == {"0.5": 1}
 
 
 def test_only_the_reference_states_ribs_are_required(tmp_path):

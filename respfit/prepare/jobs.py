@@ -102,9 +102,12 @@ def _absent(source: StateSource, organ: str, values, present: list[int], label_m
     )
 
 
-def _organ_mask(organ, source, masks, present, label_map, settings, spacing_zyx):
-    """(mask, derived): the organ's (z, y, x) mask in one state, and how a derived
-    organ (the diaphragm) was made (None when labelled). InputError when it is absent."""
+def _organ_mask(organ, source, masks, present, label_map, settings):
+    """(mask, geometry, faces, derived): the organ's (z, y, x) mask in one state on the
+    grid ``geometry`` (the label grid, or a derived organ's own finer grid), the image
+    faces it touches (None: from the mask after its components are chosen), and how a
+    derived organ (the diaphragm) was made (None when labelled). InputError when it is
+    absent."""
     from ..meshing.diaphragm import derive_diaphragm
 
     values = label_map.values(organ)
@@ -125,27 +128,34 @@ def _organ_mask(organ, source, masks, present, label_map, settings, spacing_zyx)
             )
         lower = masks.mask(*below)
         try:
-            mask = derive_diaphragm(upper, lower, spacing_zyx, thickness_mm=settings.diaphragm_thickness_mm,
-                                    max_gap_mm=settings.diaphragm_max_gap_mm)
+            sheet = derive_diaphragm(upper, lower, source.geometry, thickness_mm=settings.diaphragm_thickness_mm,
+                                     max_gap_mm=settings.diaphragm_max_gap_mm,
+                                     voxels_across=settings.diaphragm_voxels_across,
+                                     sigma_voxels=settings.sigma_voxels)
         except InputError as exc:
             raise InputError(f"{_who(source)}: {exc}") from None
-        return mask, {"method": f"sheet between {organs.in_words(above)} and {organs.in_words(below)} (respfit.meshing.diaphragm)",
-                      "thickness_mm": settings.diaphragm_thickness_mm, "max_gap_mm": settings.diaphragm_max_gap_mm}
+        del upper, lower
+        return sheet.mask, sheet.geometry, sheet.border_faces, {
+            "method": f"sheet between {organs.in_words(above)} and {organs.in_words(below)} (respfit.meshing.diaphragm)",
+            "thickness_mm": settings.diaphragm_thickness_mm, "max_gap_mm": settings.diaphragm_max_gap_mm,
+            **sheet.to_json()}
     if mask is None or not mask.any():
         raise _absent(source, organ, values, present, label_map)
-    return mask, None
+    return mask, source.geometry, None, None
 
 
-def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived) -> dict:
-    """Mesh one organ's mask into ``out_dir``; return its manifest record. Rib pieces
-    under ``min_rib_volume_mm3`` or too thin to contour are dropped and recorded;
-    InputError when nothing usable is left or the surface cannot be made closed."""
+def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived, faces=None, near_points=None) -> dict:
+    """Mesh one organ's mask (on the grid ``geometry``) into ``out_dir``; return its
+    manifest record. Rib pieces under ``min_rib_volume_mm3`` are dropped and recorded,
+    unless they lie within ``rib_keep_near_mm`` of ``near_points`` (the diaphragm's
+    surface vertices); InputError when nothing usable is left."""
     from ..meshing import surface as surf
 
     t0 = time.perf_counter()
     keep = organs.organ(organ).keep_pieces
     mask, components = surf.select_components(mask, geometry.voxel_volume, keep=keep,
-                                              min_volume_mm3=settings.min_rib_volume_mm3)
+                                              min_volume_mm3=settings.min_rib_volume_mm3, geometry=geometry,
+                                              near_points=near_points, near_mm=settings.rib_keep_near_mm)
     if keep == "largest" and components.kept_volume_mm3 < settings.min_organ_volume_mm3:
         raise InputError(
             f"{_who(source)}: the {organ} mask is tiny "
@@ -155,26 +165,18 @@ def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived) ->
     if components.kept == 0:
         raise InputError(f"{_who(source)}: every {organ} piece is under "
                          f"{settings.min_rib_volume_mm3} mm^3; check the segmentation")
-    faces = surf.border_faces(mask)
-    sigmas_used = None
+    if faces is None:
+        faces = surf.border_faces(mask)
+    target = settings.rib_target_vertices if keep == "all" else settings.target_vertices
     try:
-        if keep == "all":
-            raw, components.thin, sigmas_used = surf.marching_cubes_pieces(mask, geometry,
-                                                                           sigma_voxels=settings.sigma_voxels)
-            components.kept -= len(components.thin)
-            components.kept_volume_mm3 -= float(sum(components.thin))
-        else:
-            raw, _ = surf.marching_cubes_world(mask, geometry, sigma_voxels=settings.sigma_voxels)
-        del mask
-        target = settings.rib_target_vertices if keep == "all" else settings.target_vertices
-        final = surf.repair(surf.taubin_smooth(surf.decimate(raw, target), steps=settings.taubin_steps))
-        quality = surf.mesh_quality(final)
-        if not (quality["closed"] and quality["manifold"]):
-            raise surf.MeshingError("the surface is not closed and manifold after repair; try another "
-                                    "--target-vertices, or check the mask")
+        made = surf.mesh_mask(mask, geometry, target_vertices=target, sigma_voxels=settings.sigma_voxels,
+                              taubin_steps=settings.taubin_steps, pieces=keep == "all")
     except surf.MeshingError as exc:
-        advice = ("; check the segmentation and its label values (--labels)" if "thin" in str(exc) else "")
-        raise InputError(f"{_who(source)}, {organ}: {exc}{advice}") from None
+        raise InputError(f"{_who(source)}, {organ}: {exc}; check the segmentation and its label values (--labels)") \
+            from None
+    del mask
+    final, raw = made.surface, made.raw
+    quality = surf.mesh_quality(final)
     distance = surf.distance_to_raw(final, raw)
     rel = bundle.surface_path(source.name, organ)
     bundle.write_surface(Path(out_dir) / rel, final)
@@ -182,41 +184,41 @@ def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived) ->
     if faces:
         warnings.append(f"{organ} touches the border of the image in state {source.name!r} "
                         f"({', '.join(faces)}): its surface is closed along the border, the organ may be cut off")
-    if components.thin:
-        warnings.append(f"{organ} in state {source.name!r}: {len(components.thin)} piece(s) too thin to contour "
-                        f"were left out ({sum(components.thin):.0f} mm^3 in all)")
     return {
         "file": rel, **quality, "raw_vertices": int(len(raw.vertices)), "raw_faces": int(len(raw.faces)),
         "components": components.to_json(), "raw_distance": distance, "touches_border": bool(faces),
         "border_faces": faces, "derived": derived, "warnings": warnings,
-        **({"pieces_by_sigma_voxels": sigmas_used} if sigmas_used is not None else {}),
+        "sigma_voxels": made.sigma_voxels, "decimation": made.decimation,
+        **({"pieces_by_sigma_voxels": made.pieces_by_sigma_voxels} if made.pieces_by_sigma_voxels is not None else {}),
         "time_s": round(time.perf_counter() - t0, 3),
     }
 
 
-def state_surfaces(source: StateSource, label_map: LabelMap, organs: tuple[str, ...],
-                    settings: PrepareSettings, out_dir: str, reference: bool = True) -> dict:
+def state_surfaces(source: StateSource, label_map: LabelMap, names: tuple[str, ...],
+                   settings: PrepareSettings, out_dir: str, reference: bool = True) -> dict:
     """Worker: all surfaces of one state, written into ``out_dir``; returns the reports.
 
     The label values present are checked against ``label_map`` first
     (:func:`respfit.labelmaps.check_fits`). Only the reference state's ribs are used
     (the fixed boundary of the model), so in other states (``reference`` false) the
     ribs are meshed when they can be, and otherwise recorded as absent with a warning
-    (``file`` None), never an error."""
+    (``file`` None), never an error. Organs are meshed in the table's order, so the
+    diaphragm's surface exists when the ribs it is anchored to are chosen."""
     start = time.perf_counter()
     labels = read_labels(source)
     masks = OrganMasks(labels, label_map)
     present = labels_present(labels)
     del labels
     check_fits(label_map, present, source.where)
-    geometry = source.geometry
-    spacing_zyx = tuple(reversed(geometry.spacing))
     reports: dict = {}
-    for organ in organs:
+    for organ in names:
         t0 = time.perf_counter()
+        anchored = [o for o in names if organs.organ(o).anchor == organ and reports.get(o, {}).get("file")]
+        near = (np.vstack([bundle.read_surface(Path(out_dir) / reports[o]["file"]).vertices for o in anchored])
+                if anchored else None)
         try:
-            mask, derived = _organ_mask(organ, source, masks, present, label_map, settings, spacing_zyx)
-            reports[organ] = _organ_surface(organ, source, mask, geometry, settings, out_dir, derived)
+            mask, geometry, faces, derived = _organ_mask(organ, source, masks, present, label_map, settings)
+            reports[organ] = _organ_surface(organ, source, mask, geometry, settings, out_dir, derived, faces, near)
         except InputError as exc:
             if reference or organ not in REFERENCE_ONLY_ORGANS:
                 raise
@@ -232,8 +234,10 @@ def state_surfaces(source: StateSource, label_map: LabelMap, organs: tuple[str, 
 
 def organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, settings: PrepareSettings) -> dict:
     """Worker: tetrahedra of one reference organ and the surface's embedding. With the
-    gmsh mesher, fTetWild is the fallback when gmsh cannot mesh the decimated surface;
-    the report says which ran."""
+    gmsh mesher, the tetrahedra are checked against the targets of ``settings``
+    (:func:`respfit.meshing.tetra.tetrahedralize_checked`: more boundary vertices until
+    they are met); fTetWild is the fallback when gmsh cannot mesh the surface at all.
+    The report says which ran, each attempt, and whether the targets are met."""
     from ..meshing import tetra
     from ..meshing.surface import MeshingError
 
@@ -241,11 +245,14 @@ def organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, settings: Prepa
     surface = bundle.read_surface(Path(out_dir) / surface_rel)
     edge_mm = float(settings.tet_edge_mm[organ])
     used, note = settings.tet_mesher, None
-    mesh = None
+    mesh, quality, attempts = None, None, []
     if used == "gmsh":
         boundary_vertices = int(settings.tet_boundary_vertices[organ])
         try:
-            mesh = tetra.tetrahedralize_coarse(surface, edge_length_mm=edge_mm, boundary_vertices=boundary_vertices)
+            mesh, quality, attempts = tetra.tetrahedralize_checked(
+                surface, edge_length_mm=edge_mm, boundary_vertices=boundary_vertices,
+                p99_outside_mm=settings.tet_p99_outside_mm, max_outside_mm=settings.tet_max_outside_mm,
+                min_dihedral_deg=settings.tet_min_dihedral_deg)
         except MeshingError as exc:
             used, note = "ftetwild", f"gmsh failed ({exc}); fTetWild used instead, which is not deterministic"
             log.warning("%s: %s", organ, note)
@@ -253,23 +260,35 @@ def organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, settings: Prepa
         epsilon, coarsen = settings.epsilon_for(organ), bool(settings.tet_coarsen.get(organ, False))
         mesh = tetra.tetrahedralize(surface, edge_length_mm=edge_mm, epsilon=epsilon,
                                     stop_energy=settings.tet_stop_energy, coarsen=coarsen)
+        quality = tetra.tetrahedra_quality(mesh, surface)
     t_tet = time.perf_counter() - t0
-    embedding, outside = tetra.embed(surface.vertices, mesh)
+    outside = quality["outside"]
     bundle.write_tetmesh(Path(out_dir) / bundle.tetmesh_path(organ), mesh)
-    bundle.write_embedding(Path(out_dir) / bundle.embedding_path(organ), embedding)
-    dihedral = tetra.min_dihedral_angles(mesh)
-    return {
+    bundle.write_embedding(Path(out_dir) / bundle.embedding_path(organ), quality["embedding"])
+    meets = (quality["p99_outside_mm"] <= settings.tet_p99_outside_mm
+             and quality["max_outside_mm"] <= settings.tet_max_outside_mm
+             and quality["min_dihedral_deg"] >= settings.tet_min_dihedral_deg)
+    report = {
         "file": bundle.tetmesh_path(organ), "embedding": bundle.embedding_path(organ),
         "nodes": int(len(mesh.nodes)), "tets": int(len(mesh.tets)), "links": int(len(mesh.edges)),
         "volume_mm3": float(mesh.signed_volumes.sum()), "surface_volume_mm3": surface.volume,
-        "min_dihedral_deg": float(dihedral.min()), "p1_dihedral_deg": float(np.percentile(dihedral, 1)),
+        "min_dihedral_deg": quality["min_dihedral_deg"], "p1_dihedral_deg": quality["p1_dihedral_deg"],
         "mesher": used, "mesher_note": note, "edge_length_mm": edge_mm,
-        **({"boundary_vertices": boundary_vertices} if used == "gmsh" else {"epsilon": epsilon, "coarsen": coarsen}),
+        **({"boundary_vertices": quality["boundary_vertices"], "algorithm": quality["algorithm"],
+            "attempts": attempts} if used == "gmsh" else {"epsilon": epsilon, "coarsen": coarsen}),
         "surface_vertices_outside": int((outside > 0).sum()),
-        "surface_max_outside_mm": float(outside.max(initial=0.0)),
-        "surface_p99_outside_mm": float(np.percentile(outside, 99)) if len(outside) else 0.0,
+        "surface_max_outside_mm": quality["max_outside_mm"],
+        "surface_p99_outside_mm": quality["p99_outside_mm"],
+        "meets_targets": bool(meets),
         "time_s": round(time.perf_counter() - t0, 3), "mesher_time_s": round(t_tet, 3),
     }
+    if not meets:
+        report["warning"] = (f"{organ} tetrahedra miss the targets (99% of the surface within "
+                             f"{settings.tet_p99_outside_mm:g} mm: {quality['p99_outside_mm']:.2f}; none beyond "
+                             f"{settings.tet_max_outside_mm:g} mm: {quality['max_outside_mm']:.2f}; smallest dihedral "
+                             f"{settings.tet_min_dihedral_deg:g} deg: {quality['min_dihedral_deg']:.2f}); the best of "
+                             f"{len(attempts) or 1} tried is used")
+    return report
 
 
 class InlineExecutor:

@@ -41,6 +41,7 @@ def build_manifest(sources, label_map, choice, organs, reference, settings, stat
         warnings.append(f"one breathing state only ({states[0]}): 'respfit fit' needs a second state to match; "
                         "prepare again with one label volume per state (or a 4D file)")
     warnings += [w for s in states for r in state_reports[s]["organs"].values() for w in r["warnings"]]
+    warnings += [r["warning"] for r in tet_reports.values() if r.get("warning")]
     unique_inputs = {}
     for s in sources:
         unique_inputs.setdefault(str(s.path.resolve()), s.sha256)

@@ -56,8 +56,14 @@ class PrepareSettings:
     taubin_steps : Taubin lambda/mu step pairs after decimation.
     min_rib_volume_mm3 : rib pieces smaller than this are dropped as noise.
     min_organ_volume_mm3 : a liver or diaphragm mask smaller than this is an error.
+    rib_keep_near_mm : rib pieces under ``min_rib_volume_mm3`` are kept all the same
+      where they come within this distance of the diaphragm's surface (the organ
+      anchored to the ribs): the model fixes the diaphragm's nodes within ``D_ribs``
+      (0 to 30 mm) of the ribs, so that is where a rib attachment must not be lost.
     diaphragm_thickness_mm, diaphragm_max_gap_mm : derivation of an unlabelled
       diaphragm (:func:`respfit.meshing.diaphragm.derive_diaphragm`).
+    diaphragm_voxels_across : the derivation grid has at least this many voxels across
+      the sheet's thickness (1.25 mm for the default 5 mm; the label grid when finer).
     tet_mesher : "gmsh" (default; deterministic) or "ftetwild" (see
       :data:`TETRAHEDRA_PRESETS`). The prepared surface is embedded in the tetrahedra,
       so their boundary need not follow it exactly; the ChainMail model's cost is
@@ -79,6 +85,11 @@ class PrepareSettings:
       diaphragm, where it leaves surface vertices up to 8.5 mm outside).
     tet_stop_energy : fTetWild stops optimising when the AMIPS energy falls below this
       (its default 10; 20 saves about 40% of the time at a similar minimum dihedral).
+    tet_p99_outside_mm, tet_max_outside_mm, tet_min_dihedral_deg : what gmsh's
+      tetrahedra must meet: 99% of the surface vertices within ``tet_p99_outside_mm``
+      of their tetrahedra, none beyond ``tet_max_outside_mm``, no dihedral angle under
+      ``tet_min_dihedral_deg``. Where the decimated surface misses them, gmsh meshes
+      it again at more boundary vertices (:func:`respfit.meshing.tetra.tetrahedralize_checked`).
     """
 
     target_vertices: int = 2000
@@ -89,12 +100,17 @@ class PrepareSettings:
     min_organ_volume_mm3: float = 1000.0
     diaphragm_thickness_mm: float = 5.0
     diaphragm_max_gap_mm: float = 15.0
+    diaphragm_voxels_across: int = 4
+    rib_keep_near_mm: float = 30.0
     tet_mesher: str = TETRAHEDRA_PRESETS["fast"]["tet_mesher"]
     tet_edge_mm: dict = field(default_factory=lambda: _preset("tet_edge_mm"))
     tet_boundary_vertices: dict = field(default_factory=lambda: _preset("tet_boundary_vertices"))
     tet_epsilon: dict | float = field(default_factory=lambda: _preset("tet_epsilon", "ftetwild"))
     tet_coarsen: dict = field(default_factory=lambda: _preset("tet_coarsen", "ftetwild"))
     tet_stop_energy: float = 10.0
+    tet_p99_outside_mm: float = 2.0
+    tet_max_outside_mm: float = 5.0
+    tet_min_dihedral_deg: float = 5.0
 
     def validate(self) -> "PrepareSettings":
         if not 100 <= self.target_vertices <= 200_000:
@@ -107,6 +123,14 @@ class PrepareSettings:
             raise InputError(f"--diaphragm-thickness must be above 0 and at most 50 mm, got {self.diaphragm_thickness_mm}")
         if not 0 <= self.diaphragm_max_gap_mm <= 200:
             raise InputError(f"diaphragm max gap must be 0 to 200 mm, got {self.diaphragm_max_gap_mm}")
+        if not 1 <= self.diaphragm_voxels_across <= 20:
+            raise InputError(f"diaphragm voxels across must be 1 to 20, got {self.diaphragm_voxels_across}")
+        if not 0 <= self.rib_keep_near_mm <= 200:
+            raise InputError(f"rib keep-near distance must be 0 to 200 mm, got {self.rib_keep_near_mm}")
+        if not (0 < self.tet_p99_outside_mm <= self.tet_max_outside_mm and 0 <= self.tet_min_dihedral_deg < 60):
+            raise InputError("tetrahedra targets: need 0 < p99 outside <= max outside (mm) and a minimum dihedral "
+                             f"of 0 to 60 degrees, got {self.tet_p99_outside_mm}, {self.tet_max_outside_mm}, "
+                             f"{self.tet_min_dihedral_deg}")
         eps = self.tet_epsilon if isinstance(self.tet_epsilon, dict) else {"every organ": self.tet_epsilon}
         for organ, value in eps.items():
             if not 1e-4 <= float(value) <= 5e-2:
