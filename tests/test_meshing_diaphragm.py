@@ -70,8 +70,12 @@ def test_a_hole_where_the_organs_part_more_than_the_gap_is_filled():
 
 def test_organs_apart_by_more_than_the_gap_are_refused_with_their_distance():
     geometry, lung, liver = torso(3.0, apart_mm=30.0)
-    with pytest.raises(InputError, match=r"never come within 15 mm of each other \(they come no closer than \d\d mm\)"):
+    with pytest.raises(InputError, match=r"never come within 15 mm of each other \(they come no closer than \d\d mm\); "
+                                         r"--diaphragm-max-gap (\d\d) bridges that") as err:
         derive_diaphragm(lung, liver, geometry, thickness_mm=5.0, max_gap_mm=15.0)
+    wider = float(str(err.value).split("--diaphragm-max-gap ")[1].split()[0])
+    sheet = derive_diaphragm(lung, liver, geometry, thickness_mm=5.0, max_gap_mm=wider)  # the advice works
+    assert sheet.mask.any()
 
 
 def test_the_derivation_grid_is_capped():

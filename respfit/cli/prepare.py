@@ -33,6 +33,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="reference (inhale) state name (default: the first input)")
     p.add_argument("--diaphragm-thickness", type=float, default=5.0, metavar="MM",
                    help="thickness of a derived diaphragm, when the labels have none (default 5 mm)")
+    p.add_argument("--diaphragm-max-gap", type=float, default=15.0, metavar="MM",
+                   help="a derived diaphragm lies only where the lung bases and the abdominal organs come within this "
+                        "distance of each other (default 15 mm)")
     p.add_argument("--tetrahedra", choices=("fast", "fine", "ftetwild"), default="fast",
                    help="tetrahedra for the ChainMail model: 'fast' (default; gmsh on the surface decimated to 500 "
                         "vertices, 25 mm inside: about 1 ms per simulation, deterministic), 'fine' (1,000 vertices, "
@@ -55,7 +58,8 @@ def run(args) -> int:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
     settings = PrepareSettings.with_tetrahedra(args.tetrahedra, target_vertices=args.target_vertices,
                                                rib_target_vertices=args.rib_target_vertices,
-                                               diaphragm_thickness_mm=args.diaphragm_thickness)
+                                               diaphragm_thickness_mm=args.diaphragm_thickness,
+                                               diaphragm_max_gap_mm=args.diaphragm_max_gap)
     patient = prepare(args.labels, args.output, labels=args.label_map, organs=args.organs.split(","),
                       reference=args.reference, force=args.force, workers=args.workers, settings=settings)
     say(f"bundle: {patient.path}  states: {', '.join(patient.states)} (reference {patient.reference})"
@@ -74,6 +78,7 @@ def run(args) -> int:
         if "surface_p99_outside_mm" in info:
             outside = (f"; surface vertices outside them: 99% within {info['surface_p99_outside_mm']:.1f} mm,"
                        f" at most {info['surface_max_outside_mm']:.1f} mm")
+        missed = "; MISSES the targets (see the warning)" if info.get("meets_targets") is False else ""
         say(f"  tetrahedra {organ:<10} {info['nodes']} nodes, {info['tets']} tetrahedra,"
-              f" min dihedral {info['min_dihedral_deg']:.1f} deg{outside}")
+              f" min dihedral {info['min_dihedral_deg']:.1f} deg{outside}{missed}")
     return 0

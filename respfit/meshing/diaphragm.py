@@ -28,7 +28,8 @@ the distances; there the two masks are the label masks anti-aliased as their sur
 are (a Gaussian of ``sigma_voxels``, level 0.5) and resampled (trilinear). Distances
 come from Euclidean distance transforms of those masks, half a voxel taken off (the
 boundary lies between voxel centres). The grid's voxel count is capped
-(``max_voxels``; its spacing grows instead), which bounds the memory.
+(``max_voxels``; its spacing grows instead), which bounds the memory
+(:func:`derivation_memory_bytes`).
 """
 
 from __future__ import annotations
@@ -43,6 +44,17 @@ from ..imaging import ImageGeometry
 from .surface import bounding_box, border_faces
 
 _FACE_CONNECTIVITY = ndi.generate_binary_structure(3, 1)
+#: The derivation grid's voxel cap (:func:`derive_diaphragm`).
+MAX_VOXELS = 8_000_000
+#: Peak bytes of a derivation per voxel of its grid (the masks, the distance transforms
+#: and the band's pieces), measured about 66 to 76 on real 2 mm CT.
+BYTES_PER_VOXEL = 80
+
+
+def derivation_memory_bytes(max_voxels: int = MAX_VOXELS) -> int:
+    """A bound on the extra memory (bytes) of deriving a sheet on a grid of at most
+    ``max_voxels``."""
+    return BYTES_PER_VOXEL * int(max_voxels)
 
 
 @dataclass(frozen=True)
@@ -78,9 +90,12 @@ def _signed_distance(mask: np.ndarray, sampling) -> np.ndarray:
     """(z, y, x) float32 signed distance in mm to the boundary of ``mask`` (negative
     inside), the boundary taken half a voxel from the voxel centres on either side."""
     half = 0.5 * float(min(np.atleast_1d(sampling)))
-    outside = ndi.distance_transform_edt(~mask, sampling=sampling).astype(np.float32)
-    inside = ndi.distance_transform_edt(mask, sampling=sampling).astype(np.float32)
-    return np.where(mask, half - inside, outside - half)
+    out = ndi.distance_transform_edt(~mask, sampling=sampling)
+    out -= half
+    inside = ndi.distance_transform_edt(mask, sampling=sampling)
+    out[mask] = half - inside[mask]
+    del inside
+    return out.astype(np.float32)
 
 
 def _grow(box, pad_vox, shape):
@@ -88,11 +103,12 @@ def _grow(box, pad_vox, shape):
 
 
 def _no_sheet(max_gap_mm: float, closest_mm: float | None) -> InputError:
-    closest = (f" (they come no closer than {closest_mm:.0f} mm)" if closest_mm is not None and np.isfinite(closest_mm)
-               else "")
+    known = closest_mm is not None and np.isfinite(closest_mm)
+    closest = f" (they come no closer than {closest_mm:.0f} mm)" if known else ""
+    wider = f"--diaphragm-max-gap {int(np.ceil(closest_mm)) + 5} bridges that, " if known else ""
     return InputError(
         f"cannot derive a diaphragm: the lung bases and the abdominal organs never come within "
-        f"{max_gap_mm:g} mm of each other{closest}; check the lung and liver/abdomen labels (--labels), "
+        f"{max_gap_mm:g} mm of each other{closest}; {wider}or check the lung and liver/abdomen labels (--labels), "
         "or label the diaphragm"
     )
 
@@ -111,7 +127,7 @@ def _resample(mask: np.ndarray, box, sigma_voxels: float, scale_zyx, start_zyx, 
 
 def derive_diaphragm(lung_bases: np.ndarray, abdomen: np.ndarray, geometry: ImageGeometry, *,
                      thickness_mm: float = 5.0, max_gap_mm: float = 15.0, voxels_across: int = 4,
-                     sigma_voxels: float = 0.8, max_voxels: int = 12_000_000) -> DerivedSheet:
+                     sigma_voxels: float = 0.8, max_voxels: int = MAX_VOXELS) -> DerivedSheet:
     """The diaphragm between ``lung_bases`` and ``abdomen``, (z, y, x) bool masks on the
     label grid ``geometry``, on a derivation grid fine enough for ``thickness_mm``.
 

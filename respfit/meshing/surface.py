@@ -258,6 +258,44 @@ def count_components(surface: Surface) -> int:
     return int(len(np.unique(_components(surface.faces, len(surface.vertices)))))
 
 
+#: With ``one_piece``, a contour whose largest component holds at least this share of
+#: the enclosed volume is kept as that component (the rest: crumbs the blur cut off, or
+#: the wall of a cavity it closed); otherwise the next, thinner, anti-aliasing is tried.
+ONE_PIECE_SHARE = 0.99
+
+
+def _keep_components(surface: Surface, keep: np.ndarray) -> Surface:
+    comp = _components(surface.faces, len(surface.vertices))
+    return _compact(surface.vertices, surface.faces[keep[comp]])
+
+
+def contour_one_piece(mask: np.ndarray, geometry: ImageGeometry, *, sigma_voxels: float = 0.8, margin: int = 3,
+                      near_isotropic: bool = True, one_piece: bool = True) -> tuple[Surface, float, float]:
+    """:func:`marching_cubes_world`, and the volume (mm^3) of the crumbs left out of a
+    one-piece contour."""
+    box = bounding_box(mask)
+    if box is None:
+        raise MeshingError("the mask is empty")
+    last = None
+    for sigma, subsample in _ladder(sigma_voxels, near_isotropic):
+        surface = _contour_box(mask, box, geometry, sigma, margin, subsample)
+        if surface is None:
+            continue
+        last = surface, sigma, 0.0
+        if not one_piece:
+            break
+        volumes = _component_volumes(surface)
+        if len(volumes) == 1:
+            break
+        largest = int(np.argmax(volumes))
+        if volumes[largest] >= ONE_PIECE_SHARE * np.abs(volumes).sum():
+            keep = np.zeros(len(volumes), dtype=bool)
+            keep[largest] = True
+            last = _keep_components(surface, keep), sigma, float(np.abs(volumes).sum() - volumes[largest])
+            break
+    return last  # the last rung, the binary mask itself, always has a surface
+
+
 def marching_cubes_world(mask: np.ndarray, geometry: ImageGeometry, *, sigma_voxels: float = 0.8,
                          margin: int = 3, near_isotropic: bool = True,
                          one_piece: bool = False) -> tuple[Surface, float]:
@@ -274,23 +312,16 @@ def marching_cubes_world(mask: np.ndarray, geometry: ImageGeometry, *, sigma_vox
     vertices, and decimation is that much faster.
 
     Where the field nowhere reaches the level (a mask about a voxel thick), or, with
-    ``one_piece``, the surface falls apart into several components (a thin bridge
-    blurred away), the mask is contoured again without subsampling and with each of
-    :data:`THIN_SIGMAS` below ``sigma_voxels``, then with none: marching cubes of the
-    binary mask itself, which has a surface wherever there is a voxel.
+    ``one_piece``, the surface falls apart into pieces of which none holds
+    :data:`ONE_PIECE_SHARE` of the volume (a thin bridge blurred away), the mask is
+    contoured again without subsampling and with each of :data:`THIN_SIGMAS` below
+    ``sigma_voxels``, then with none: marching cubes of the binary mask itself, which
+    has a surface wherever there is a voxel. A one-piece contour keeps its largest
+    component (:func:`contour_one_piece` also says how much it left out).
     """
-    box = bounding_box(mask)
-    if box is None:
-        raise MeshingError("the mask is empty")
-    last = None
-    for sigma, subsample in _ladder(sigma_voxels, near_isotropic):
-        surface = _contour_box(mask, box, geometry, sigma, margin, subsample)
-        if surface is None:
-            continue
-        last = surface, sigma
-        if not one_piece or count_components(surface) == 1:
-            break
-    return last  # the last rung, the binary mask itself, always has a surface
+    surface, sigma, _ = contour_one_piece(mask, geometry, sigma_voxels=sigma_voxels, margin=margin,
+                                          near_isotropic=near_isotropic, one_piece=one_piece)
+    return surface, sigma
 
 
 def _concatenate(surfaces: list[Surface]) -> Surface:
@@ -570,17 +601,21 @@ def self_intersecting_faces(surface: Surface) -> int:
 
 
 def is_closed_outward(surface: Surface) -> bool:
-    """Closed, manifold, coherently oriented, and every component enclosing a positive
-    volume (outward normals)."""
-    return _closed_manifold(surface) and bool((_component_volumes(surface) > 0).all())
+    """Closed, manifold, coherently oriented, and no component enclosing a negative
+    volume (outward normals; a piece decimated flat, of no volume, is not inward)."""
+    if not _closed_manifold(surface):
+        return False
+    volumes = _component_volumes(surface)
+    return bool(volumes.max() > 0 and (volumes >= -1e-9 * volumes.max()).all())
 
 
 @dataclass
 class OrganSurface:
     """What :func:`mesh_mask` made: the final ``surface`` and the ``raw`` marching-cubes
     surface (world mm), the anti-aliasing used (``sigma_voxels``; for pieces, how many
-    each sigma served), and the decimator (``decimation``) and smoothing (``smoothed``)
-    that the final surface went through."""
+    each sigma served), the volume of crumbs a one-piece contour left out
+    (``contour_dropped_mm3``), and the decimator (``decimation``) and smoothing
+    (``smoothed``) that the final surface went through."""
 
     surface: Surface
     raw: Surface
@@ -588,6 +623,7 @@ class OrganSurface:
     decimation: str
     smoothed: bool
     pieces_by_sigma_voxels: dict | None = None
+    contour_dropped_mm3: float = 0.0
 
 
 def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, *, target_vertices: int, sigma_voxels: float = 0.8,
@@ -598,7 +634,9 @@ def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, *, target_vertices: int
     ``pieces``: the mask is many pieces kept apart (the ribs:
     :func:`marching_cubes_pieces`); otherwise one piece (:func:`marching_cubes_world`
     with ``one_piece``). Then :func:`decimate`, :func:`taubin_smooth` and
-    :func:`repair`, checked (:func:`is_closed_outward`). Should the checked result still
+    :func:`repair`, checked (:func:`is_closed_outward`); for pieces (a boundary for
+    distances only) fast-simplification's result is not held to the input's topology,
+    only the repaired result to the check. Should the checked result still
     fail, the steps are tried again with pymeshlab's decimation alone, then without
     decimation (the raw surface smoothed), then the raw surface itself, which marching
     cubes makes closed. A one-piece surface (it will be filled with tetrahedra) must
@@ -608,11 +646,17 @@ def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, *, target_vertices: int
     """
     if pieces:
         raw, used = marching_cubes_pieces(mask, geometry, sigma_voxels=sigma_voxels)
-        sigma = float(sigma_voxels)
+        sigma, crumbs = float(sigma_voxels), 0.0
     else:
-        raw, sigma = marching_cubes_world(mask, geometry, sigma_voxels=sigma_voxels, one_piece=True)
+        raw, sigma, crumbs = contour_one_piece(mask, geometry, sigma_voxels=sigma_voxels)
         used = None
-    decimated, how = decimate_checked(raw, target_vertices)
+    if pieces and len(raw.vertices) > target_vertices:
+        # a boundary for distances only: a decimation that joins two close pieces is
+        # acceptable if the result, repaired, is closed and manifold
+        decimated, how = _to_vertex_count(_fast_simplification, raw, target_vertices, euler_characteristic(raw),
+                                          0.02, 4), "fast-simplification"
+    else:
+        decimated, how = decimate_checked(raw, target_vertices)
     candidates = [(decimated, how, True)]
     if how == "fast-simplification":
         candidates.append((None, "pymeshlab", True))
@@ -624,7 +668,7 @@ def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, *, target_vertices: int
             surface = decimate_topology_kept(raw, target_vertices)
         final = repair(taubin_smooth(surface, steps=taubin_steps)) if smooth else orient_outward(surface)
         if is_closed_outward(final) and (pieces or how != "fast-simplification" or not self_intersecting_faces(final)):
-            return OrganSurface(final, raw, sigma, how, smooth and taubin_steps > 0, used)
+            return OrganSurface(final, raw, sigma, how, smooth and taubin_steps > 0, used, crumbs)
     raise MeshingError(  # pragma: no cover - marching cubes of a padded field is closed
         "the marching-cubes surface is not closed; check the mask (it should be a binary volume)")
 

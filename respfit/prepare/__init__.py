@@ -12,9 +12,11 @@ diaphragm are tetrahedralised and the surfaces embedded in their tetrahedra
 The label map is checked against the label values present before anything is
 meshed: ``auto`` (the default) picks the preset they fit, a preset they do not fit
 is refused (:mod:`respfit.labelmaps`). Only the reference state's ribs are required
-(the model's fixed boundary): rib pieces too small or too thin to contour are
-dropped and recorded, and another state's ribs that cannot be meshed are recorded as
-absent with a warning. Each state's image extent and, per organ, the image faces its
+(the model's fixed boundary): rib pieces under the noise volume are dropped and
+recorded unless they lie near the diaphragm (the rib attachment), and another state's
+ribs that cannot be meshed are recorded as absent with a warning. The reference
+organs' tetrahedra are checked against targets (how far the surface lies outside them,
+the smallest dihedral angle) and made again where they miss them. Each state's image extent and, per organ, the image faces its
 mask touches are recorded for the field-of-view rule of the metric
 (:mod:`respfit.field_of_view`).
 

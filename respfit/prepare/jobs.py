@@ -39,18 +39,22 @@ WORKER_BASE_BYTES = 300 * 2**20
 JOB_BYTES_PER_VOXEL = 11
 
 
-def job_memory_bytes(voxels: int) -> int:
-    """Estimated peak resident memory (bytes) of one worker meshing a state of ``voxels``."""
-    return WORKER_BASE_BYTES + JOB_BYTES_PER_VOXEL * int(voxels)
+def job_memory_bytes(voxels: int, *, derives: bool = False) -> int:
+    """Estimated peak resident memory (bytes) of one worker meshing a state of ``voxels``;
+    ``derives``: with a derived diaphragm, whose own grid adds up to
+    :func:`respfit.meshing.diaphragm.derivation_memory_bytes`."""
+    from ..meshing.diaphragm import derivation_memory_bytes
+
+    return WORKER_BASE_BYTES + JOB_BYTES_PER_VOXEL * int(voxels) + (derivation_memory_bytes() if derives else 0)
 
 
 def prepare_workers(voxels: int, jobs: int, *, cores: int | None = None,
-                    budget_bytes: int = MEMORY_BUDGET_BYTES) -> int:
+                    budget_bytes: int = MEMORY_BUDGET_BYTES, derives: bool = False) -> int:
     """The worker count ``prepare`` uses when none is given: the usable cores, no more
     than there are jobs, and no more than fit in ``budget_bytes`` at
     :func:`job_memory_bytes` each (after the parent's own base), at least 1."""
     cores = usable_cores() if cores is None else cores
-    fit = (budget_bytes - WORKER_BASE_BYTES) // job_memory_bytes(voxels)
+    fit = (budget_bytes - WORKER_BASE_BYTES) // job_memory_bytes(voxels, derives=derives)
     return max(1, min(cores, jobs, int(fit)))
 
 
@@ -189,6 +193,7 @@ def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived, fa
         "components": components.to_json(), "raw_distance": distance, "touches_border": bool(faces),
         "border_faces": faces, "derived": derived, "warnings": warnings,
         "sigma_voxels": made.sigma_voxels, "decimation": made.decimation,
+        "contour_dropped_mm3": round(made.contour_dropped_mm3, 1),
         **({"pieces_by_sigma_voxels": made.pieces_by_sigma_voxels} if made.pieces_by_sigma_voxels is not None else {}),
         "time_s": round(time.perf_counter() - t0, 3),
     }

@@ -104,7 +104,9 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
             choice = {"requested": str(labels), "chosen": label_map.name, "reason": "named with --labels"}
         settings.check_tetrahedral_organs(o for o in organs if o in TETRAHEDRAL_ORGANS)
         tet_jobs = sum(o in TETRAHEDRAL_ORGANS for o in organs)
-        workers = workers or prepare_workers(int(np.prod(sources[0].geometry.size)), max(len(sources), tet_jobs))
+        derives = any(organ_table.organ(o).derived_between is not None and not label_map.values(o) for o in organs)
+        workers = workers or prepare_workers(int(np.prod(sources[0].geometry.size)), max(len(sources), tet_jobs),
+                                             derives=derives)
         log.info("preparing %d state(s) (%s; reference %s), organs %s, label map %s (%s), %d worker(s)",
                  len(sources), ", ".join(names), reference, ", ".join(organs), label_map.name,
                  "chosen by --labels auto: " + choice["reason"] if auto else "named with --labels", workers)
