@@ -208,9 +208,10 @@ def main() -> int:
     for organ, (nn, nl, na, t) in stages.items():
         print(f"   {organ:<10} {nn:>6} {nl:>6} {na:>6} " + " ".join(f"{t[k]:>11.3f}" for k in names))
     med_fast, min_fast = _timed(lambda: model.run(p), args.repeats)
-    slow = RespirationModel.from_patient(patient, backend="numpy")
-    med_np, min_np = _timed(lambda: slow.run(p), max(2, args.repeats // 5))
-    a, b = model.run(p), slow.run(p)
+    from _chainmail_numpy import NumpyKernel
+
+    med_np, min_np = _with_kernel(NumpyKernel(), lambda: _timed(lambda: model.run(p), max(2, args.repeats // 5)))
+    a, b = model.run(p), _with_kernel(NumpyKernel(), lambda: model.run(p))
     diff = max(np.abs(a.surfaces[o] - b.surfaces[o]).max() for o in a.surfaces)
     base = _baseline_kernel(args.baseline)
     print(f"   {'kernel':<34} {'median ms':>10} {'min ms':>10} {'x fast':>8}")
@@ -300,13 +301,13 @@ def main() -> int:
     else:
         from respfit.optimizers import get_optimizer, run
         from respfit.optimizers.fitness import plain_fitness
-        from respfit.problem import RespirationProblem
+        from respfit.problem import ProblemOptions, RespirationProblem
 
         plain = plain_fitness()  # the fitness the fits below minimise (basic-ga's)
 
         optima, problems = {}, {}
         for membership in ("hard", "smooth"):
-            problem = RespirationProblem(patient, "exhale", model_settings={"membership": membership})
+            problem = RespirationProblem(patient, "exhale", options=ProblemOptions(model_settings={"membership": membership}))
             t = time.perf_counter()
             optima[membership] = run(get_optimizer("basic-ga", population_size=100), problem, budget=budget, seed=0).x
             problems[membership] = problem

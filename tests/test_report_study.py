@@ -14,7 +14,7 @@ from report_records import sphere, write_study
 from respfit.errors import BundleError, InputError
 from respfit.report import write_study_report
 from respfit.report.figures import bar_figure
-from respfit.report.study import map_run, patient_summary, read_study
+from respfit.report.study import patient_summary, read_study
 
 SEEDS = range(10)
 ODD = "P<2>&"  # a 4D patient whose name must be escaped in HTML and made safe in file names
@@ -134,7 +134,7 @@ def test_4d_patients_are_averaged_over_their_states_and_the_bars_show_it(study):
 def test_the_error_maps_show_the_best_run_of_the_largest_motion(study):
     folder, _ = study
     s = read_study(folder)
-    run = map_run(s, ODD)
+    run = s.map_run(ODD)
     assert run.state == "phase2"  # larger no-motion error
     same_state = [r for r in s.runs if r.patient == ODD and r.state == "phase2"]
     assert run.total_rms_mm() == min(r.total_rms_mm() for r in same_state)
@@ -207,7 +207,8 @@ def test_bad_study_folders_are_named_in_the_error(tmp_path, edit, message):
 def test_a_study_of_real_fits_gets_its_maps_from_the_rebuilt_problems(toy_bundle, tmp_path):
     import json
 
-    from respfit.fit import fit
+    from respfit.fit import FitPlan, fit
+    from respfit.optimizers import get_optimizer
 
     folder = tmp_path / "toy-study"
     (folder / "runs").mkdir(parents=True)
@@ -217,8 +218,9 @@ def test_a_study_of_real_fits_gets_its_maps_from_the_rebuilt_problems(toy_bundle
                                                ("nelder-mead", (0,), 16, {})):
         for seed in seeds:
             run_id = f"toy-exhale-{optimizer}-{seed}"
-            res = fit(toy_bundle.path, optimizer=optimizer, budget=budget, seed=seed, settings=settings, workers=1,
-                      output=folder / "runs" / f"{run_id}.json")
+            res = fit(toy_bundle.path, output=folder / "runs" / f"{run_id}.json",
+                      optimizer=get_optimizer(optimizer, **settings), plan=FitPlan(budget=budget, seed=seed),
+                      workers=1)
             (r,) = res["runs"]
             organs = res["objectives"]
             row = [run_id, "toy", r["state"], optimizer, seed, r["evaluations"], r["wall_time_s"], r["stop_reason"]]

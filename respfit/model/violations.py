@@ -18,8 +18,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
+from .._validation import number
 from . import chainmail as cm
-from .parameters import INDEX, N_PARAMETERS
+from .parameters import INDEX, N_PARAMETERS, limit_names
 
 __all__ = ["DEFAULT_TOLERANCE_MM", "link_residuals", "link_violations", "rms_mm"]
 
@@ -44,10 +45,9 @@ def link_residuals(model, params, simulation=None) -> dict[str, np.ndarray]:
         if x.shape != graph.rest.shape:
             raise InputError(f"link_residuals: {organ} simulation has nodes of shape {x.shape}, the model "
                              f"{graph.rest.shape}; give the simulation of this model")
-        lo, hi, rad = cm.link_limits(graph, p[INDEX[f"{organ}_compression"]], p[INDEX[f"{organ}_stretch"]],
-                                     p[INDEX[f"{organ}_shear"]])
+        lo, hi, rad = cm.link_limits(graph, *(p[INDEX[name]] for name in limit_names(organ)))
         d = x[graph.links[:, 1]] - x[graph.links[:, 0]]
-        _, v2 = cm._correction_np(d, graph.directions, lo, hi, rad)
+        _, v2 = cm.link_corrections(d, graph.directions, lo, hi, rad)
         out[organ] = np.sqrt(v2)
     return out
 
@@ -59,8 +59,7 @@ def link_violations(model, params, simulation=None, *, tolerance_mm: float = DEF
 
     Returns ``{organ: {...} for each deformed organ, "all": {...}}`` of numbers.
     """
-    if isinstance(tolerance_mm, bool) or not isinstance(tolerance_mm, (int, float)) or not tolerance_mm >= 0:
-        raise InputError(f"link_violations: tolerance_mm must be a number >= 0 (mm), got {tolerance_mm!r}")
+    number("link_violations: tolerance_mm", tolerance_mm, low=0.0, meaning="mm")
     res = link_residuals(model, params, simulation)
     out = {o: _summary(r, tolerance_mm) for o, r in res.items()}
     out["all"] = _summary(np.concatenate(list(res.values())), tolerance_mm)

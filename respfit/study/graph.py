@@ -13,7 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from .spec import OptimizerSpec, PatientSpec, StudySpec
+from ..problem import ProblemOptions
+from .spec import MethodSpec, PatientSpec, StudySpec
 
 __all__ = ["RunTask", "run_terms", "paired_seed", "plan_runs", "run_id"]
 
@@ -28,18 +29,19 @@ def run_id(patient: str, state: str, optimizer: str, seed: int) -> str:
 class RunTask:
     """One seeded fit of one target state (everything a worker needs; picklable).
 
-    bundle : the patient bundle folder (absolute). reference : the run_id whose
-    record gives this run's evolved weights / evaluation count, or None.
+    bundle : the patient bundle folder (absolute). problem : the study's
+    :class:`respfit.problem.ProblemOptions`. reference : the run_id whose record gives
+    this run's evolved weights / evaluation count, or None.
     """
 
     run_id: str
     patient: str
     state: str
-    optimizer: OptimizerSpec
+    optimizer: MethodSpec
     seed: int
     bundle: Path
     study_dir: Path
-    model: dict
+    problem: ProblemOptions
     reference: str | None = None
 
     @property
@@ -51,7 +53,7 @@ class RunTask:
         return self.study_dir / "checkpoints" / self.run_id
 
 
-def paired_seed(spec: StudySpec, optimizer: OptimizerSpec, seed: int) -> int:
+def paired_seed(spec: StudySpec, optimizer: MethodSpec, seed: int) -> int:
     """The seed of the reference run a fairness run pairs with (the rule in
     :mod:`respfit.study.spec`): the same seed, or the first declared seed for
     ``pairing = "first-seed"`` and for deterministic optimisers (run once)."""
@@ -73,11 +75,11 @@ def plan_runs(spec: StudySpec, patient: PatientSpec, states, bundle: Path, study
                     ref = run_id(patient.name, state, ref_opt.label, paired_seed(spec, opt, seed))
                 tasks.append(RunTask(run_id=run_id(patient.name, state, opt.label, seed), patient=patient.name,
                                      state=state, optimizer=opt, seed=seed, bundle=Path(bundle),
-                                     study_dir=Path(study_dir), model=dict(spec.model), reference=ref))
+                                     study_dir=Path(study_dir), problem=spec.problem, reference=ref))
     return tasks
 
 
-def run_terms(optimizer: OptimizerSpec, reference_run: dict | None) -> tuple[dict | None, int]:
+def run_terms(optimizer: MethodSpec, reference_run: dict | None) -> tuple[dict | None, int]:
     """(weights, budget) of a run under the fairness rules (docs/method.md section 7,
     :func:`respfit.fairness.fair_terms`): the reference run's final weights by organ
     for an optimiser whose class declares ``fair_fitness = "evolved"`` (else None: its
