@@ -119,6 +119,23 @@ def _pieces_near(labels: np.ndarray, candidates: np.ndarray, box, geometry: Imag
     return near
 
 
+def _cavities(piece: np.ndarray) -> np.ndarray | None:
+    """The background voxels of a (z, y, x) box that no 6-connected path joins to the
+    box's faces (cavities enclosed by ``piece``), or None when there are none. One
+    labelling pass (``binary_fill_holes`` dilates until it converges, slow on large boxes)."""
+    background, count = ndi.label(~piece, structure=_FACE_CONNECTIVITY)
+    if count == 0:
+        return None
+    outside = np.zeros(count + 1, dtype=bool)
+    for axis in range(3):
+        for index in (0, -1):
+            outside[np.unique(np.take(background, index, axis=axis))] = True
+    outside[0] = True
+    if outside.all():
+        return None
+    return ~outside[background]
+
+
 def select_components(mask: np.ndarray, voxel_volume: float, *, keep: str, min_volume_mm3: float = 0.0,
                       geometry: ImageGeometry | None = None, near_points: np.ndarray | None = None,
                       near_mm: float = 0.0) -> tuple[np.ndarray, ComponentReport]:
@@ -154,11 +171,12 @@ def select_components(mask: np.ndarray, voxel_volume: float, *, keep: str, min_v
     report.kept_volume_mm3 = float(sizes[kept[1:]].sum())
     report.dropped = sorted((float(v) for v in sizes[~kept[1:]]), reverse=True)
     piece = kept[labels]
+    del labels
     if keep == "largest":
-        solid = ndi.binary_fill_holes(piece, structure=_FACE_CONNECTIVITY)
-        filled = float(np.count_nonzero(solid & ~piece)) * voxel_volume
-        if filled:
-            piece = solid
+        cavities = _cavities(piece)
+        if cavities is not None:
+            filled = float(np.count_nonzero(cavities)) * voxel_volume
+            piece |= cavities
             report.cavities_filled_mm3 = filled
             report.kept_volume_mm3 += filled
     out = np.zeros_like(mask)
