@@ -179,11 +179,15 @@ def boundary_faces(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray]:
     return faces[once], owner[once]
 
 
-def peel_boundary_slivers(mesh: TetMesh, min_dihedral_deg: float, *, rounds: int = 10) -> TetMesh:
+def peel_boundary_slivers(mesh: TetMesh, min_dihedral_deg: float, *, rounds: int = 10,
+                          max_share: float = 0.01) -> TetMesh:
     """``mesh`` without the tetrahedra on its boundary (with a boundary face) whose
     smallest dihedral angle is under ``min_dihedral_deg``, repeated while a round
-    exposes more (at most ``rounds``). A sliver on a thin boundary triangle has next to
-    no volume: peeling it moves the boundary by its thickness. Interior slivers stay."""
+    exposes more (at most ``rounds``, and no more than ``max_share`` of the tetrahedra
+    in all: slivers are few, and a high threshold must not eat the mesh). A sliver on a
+    thin boundary triangle has next to no volume: peeling it moves the boundary by its
+    thickness. Interior slivers stay."""
+    budget = int(max_share * len(mesh.tets))
     for _ in range(rounds):
         if min_dihedral_deg <= 0 or not len(mesh.tets):
             break
@@ -193,8 +197,9 @@ def peel_boundary_slivers(mesh: TetMesh, min_dihedral_deg: float, *, rounds: int
         on_boundary = np.zeros(len(mesh.tets), dtype=bool)
         on_boundary[boundary_faces(mesh)[1]] = True
         peel = bad & on_boundary
-        if not peel.any() or peel.all():
+        if not peel.any() or int(peel.sum()) > budget:
             break
+        budget -= int(peel.sum())
         mesh = _positive(mesh.nodes, mesh.tets[~peel])
     return mesh
 
