@@ -74,7 +74,8 @@ def test_the_ribs_where_the_diaphragm_attaches_are_kept(bundles, case):
 
 
 @pytest.mark.parametrize("case", CASES)
-def test_the_lung_bases_move_between_phases(bundles, case):
+def test_the_derived_dome_rises_at_exhale(bundles, case):
     p = bundles(case)
-    top = {s: np.percentile(p.surface(s, "diaphragm").vertices[:, 2], 95) for s in STATES}
-    assert abs(top["T50"] - top["T00"]) > 2.0  # exhale moves the dome
+    height = {s: np.median(p.surface(s, "diaphragm").vertices[:, 2]) for s in STATES}  # LPS: +z is superior
+    assert height["T50"] - height["T00"] > 3.0  # end-exhale: the dome is higher
+    assert abs(height["T90"] - height["T00"]) < height["T50"] - height["T00"]  # late inhale: near the reference
