@@ -241,6 +241,15 @@ class Patient:
         fov = self.manifest.get("field_of_view") or {}
         return tuple((fov.get(state) or {}).get("border_faces", {}).get(organ, ()))
 
+    def scanned_box(self, state: str):
+        """The scanned region of ``state``'s image (:class:`respfit.field_of_view.ScannedBox`),
+        or None when prepare had no CT or box for it (the whole grid)."""
+        from .field_of_view import ScannedBox
+
+        self.check_state(state)
+        entry = ((self.manifest.get("field_of_view") or {}).get(state) or {}).get("scanned_box")
+        return ScannedBox.from_json(entry) if entry else None
+
     def image_geometry(self, state: str) -> ImageGeometry:
         """The image grid of ``state`` (its field of view; every state shares one grid)."""
         self.check_state(state)

@@ -3,6 +3,7 @@ image border is left out of E_RMS, and nothing changes without border contact.""
 
 from __future__ import annotations
 
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -151,3 +152,101 @@ def test_a_cut_target_is_fitted_without_an_error_band_and_an_uncut_one_as_before
     assert on["best_vector"] == off["best_vector"] and on["history"] == off["history"]
     for organ in ("liver", "diaphragm"):
         assert on["best"][organ] == off["best"][organ] and on["best"][organ]["fov_excluded_fraction"] == 0.0
+
+
+# --- the scanned region: padding slabs inside the grid, found from the CT ------------
+
+def test_the_scanned_box_of_a_ct_leaves_out_constant_slabs_only():
+    from respfit.field_of_view import ScannedBox, scanned_box_of_ct
+
+    ct = np.random.default_rng(0).normal(size=(20, 12, 10)).astype(np.float32)  # (z, y, x)
+    ct[:3] = -1000.0  # padding slabs below and above the scanned range
+    ct[16:] = -1000.0
+    ct[8] = 5.0  # a constant slice between scanned ones stays
+    box = scanned_box_of_ct(ct, source="CT ct.nii.gz")
+    assert box.index_min == (0, 0, 3) and box.index_max == (9, 11, 15)
+    grid = ImageGeometry((10, 12, 20), (1.0, 1.0, 2.0), (0.0, 0.0, 0.0), IDENTITY)
+    assert box.inner_faces(grid) == ["z_min", "z_max"] and not box.is_whole(grid)
+    assert "z 3-15 of 0-19" in box.source
+    assert ScannedBox.from_json(box.to_json()) == box
+    top = [[5.0, 5.0, 30.5], [5.0, 5.0, 20.0]]  # index z 15.25: reaches the box's top face; index z 10: inside
+    assert box.touched_faces(top, grid) == ["z_max"] and box.touched_faces(top[1:], grid) == []
+    fov = FieldOfView(grid, ("z_max",), box=box)  # clips 2 voxels inside the box, not the grid
+    assert fov.inside([[5, 5, 25.9], [5, 5, 26.1]]).tolist() == [True, False]
+
+
+def test_a_world_box_is_the_voxels_whose_centres_it_holds():
+    from respfit.field_of_view import scanned_box_of_world
+
+    grid = ImageGeometry((10, 12, 20), (1.0, 1.0, 2.0), (0.0, 0.0, 0.0), IDENTITY)
+    box = scanned_box_of_world((-5, -5, 3.5, 100, 100, 30.1), grid)
+    assert box.index_min == (0, 0, 2) and box.index_max == (9, 11, 15)
+    with pytest.raises(InputError, match="--scanned-box .* holds no voxel of the image"):
+        scanned_box_of_world((200, 200, 200, 300, 300, 300), grid)
+
+
+@pytest.fixture(scope="module")
+def padded_pair(tmp_path_factory, cut_and_whole_pair):
+    """Phantom A at scale 0.4 on its whole grid, with the labels and a CT of constant
+    slabs above the slice where the 'cut' pair's image ends: the scan, not the grid,
+    cuts the exhale liver and dome. Prepared with the CT and without it."""
+    from respfit.prepare import prepare
+
+    folder, bundles = cut_and_whole_pair
+    cut = bundles["cut"]
+    slices = cut.geometry.size[2]
+    whole = bundles["whole"]
+    g = whole.geometry
+    d = folder / "padded"
+    d.mkdir()
+    rng = np.random.default_rng(3)
+    files, cts = [], []
+    import SimpleITK as sitk
+
+    for state in ("inhale", "exhale"):
+        labels = sitk.GetArrayFromImage(sitk.ReadImage(str(folder / "whole" / f"{state}.nii.gz")))
+        labels[slices:] = 0  # nothing segmented where nothing was scanned
+        files.append(write_labels(d / f"{state}.nii.gz", labels, g))
+        ct = rng.normal(40.0, 30.0, size=labels.shape).astype(np.int16)
+        ct[slices:] = -1024  # the padding value
+        image = sitk.GetImageFromArray(ct)
+        image.SetSpacing(g.spacing), image.SetOrigin(g.origin), image.SetDirection(g.direction)
+        sitk.WriteImage(image, str(d / f"ct-{state}.nii.gz"))
+        cts.append(d / f"ct-{state}.nii.gz")
+    with_ct = prepare(files, d / "with-ct", workers=1, ct=cts)
+    without = prepare(files, d / "without", workers=1)
+    return cut, with_ct, without, slices
+
+
+def test_an_organ_cut_by_the_scan_is_treated_as_cut_by_the_image_border(padded_pair):
+    from respfit.problem import RespirationProblem
+
+    cut, with_ct, without, slices = padded_pair
+    box = with_ct.scanned_box("exhale")
+    assert box.index_max[2] == slices - 1 and box.index_min == (0, 0, 0) and "CT ct-exhale.nii.gz" in box.source
+    assert "z_max" in with_ct.border_faces("exhale", "liver") and without.scanned_box("exhale") is None
+    assert with_ct.border_faces("exhale", "liver") == cut.border_faces("exhale", "liver")
+    report = RespirationProblem(with_ct, "exhale").identity_report()
+    reference = RespirationProblem(cut, "exhale").identity_report()  # the image itself ends there
+    unclipped = RespirationProblem(without, "exhale").identity_report()
+    for organ in ("diaphragm", "liver"):
+        if reference[organ]["fov_excluded_fraction"] > 0:
+            assert report[organ]["fov_excluded_fraction"] == pytest.approx(reference[organ]["fov_excluded_fraction"],
+                                                                           abs=0.01)
+            assert report[organ]["rms_mm"] == pytest.approx(reference[organ]["rms_mm"], rel=0.05)
+            assert unclipped[organ]["fov_excluded_fraction"] == 0.0  # without the CT the slab's cut goes unseen
+
+
+def test_ct_images_must_match_their_labels(padded_pair, tmp_path):
+    from respfit.prepare import prepare
+
+    cut, with_ct, _, _ = padded_pair
+    folder = Path(with_ct.path).parent
+    labels = [folder / "inhale.nii.gz", folder / "exhale.nii.gz"]
+    with pytest.raises(InputError, match="--ct: 1 CT image.s. for 2 label input.s.; give one CT per label volume"):
+        prepare(labels, tmp_path / "b", ct=[folder / "ct-inhale.nii.gz"])
+    with pytest.raises(InputError, match="is not on the grid of its labels"):
+        prepare(labels, tmp_path / "b", ct=[Path(cut.path).parent / "inhale.nii.gz"] * 2)
+    with pytest.raises(InputError, match="--ct and --scanned-box: give one"):
+        prepare(labels, tmp_path / "b", ct=[folder / "ct-inhale.nii.gz"] * 2, scanned_box=(0, 0, 0, 1, 1, 1))
+    assert not (tmp_path / "b").exists()

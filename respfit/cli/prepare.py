@@ -23,8 +23,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="label map: 'auto' (default: 'respfit' when the values fit it, 'totalsegmentator' when "
                         "they look like its output, else an error), 'respfit' (1 liver, 2 diaphragm, 3 ribs, "
                         "4 lung bases), 'totalsegmentator', or a JSON/TOML file {organ: [values]}")
-    p.add_argument("--organs", default="liver,diaphragm,ribs", metavar="LIST",
-                   help="comma-separated organs to mesh (default: liver,diaphragm,ribs)")
+    p.add_argument("--organs", default="diaphragm,liver,ribs", metavar="LIST",
+                   help="comma-separated organs to mesh (default: diaphragm,liver,ribs)")
     p.add_argument("--target-vertices", type=int, default=2000, metavar="N",
                    help="vertices per liver and diaphragm surface (default 2000)")
     p.add_argument("--rib-target-vertices", type=int, default=4000, metavar="N",
@@ -44,6 +44,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="worker processes (default: one per core this process may use, no more than the states, "
                         "and no more than fit in 4 GiB by an estimate from the image size; 1 runs everything in "
                         "this process)")
+    p.add_argument("--ct", nargs="+", metavar="CT", default=None,
+                   help="the CT images the labels were segmented from, one per label volume in the same order (a "
+                        "4D CT for a 4D label file): the scanned region of each is found (slabs of one padding "
+                        "value left out), and an organ cut by it is treated as cut by the image's border")
+    p.add_argument("--scanned-box", nargs=6, type=float, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"), default=None,
+                   help="or the scanned region as a box in world mm (LPS), for every state")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     return p
 
@@ -61,9 +67,14 @@ def run(args) -> int:
                                                diaphragm_thickness_mm=args.diaphragm_thickness,
                                                diaphragm_max_gap_mm=args.diaphragm_max_gap)
     patient = prepare(args.labels, args.output, labels=args.label_map, organs=args.organs.split(","),
-                      reference=args.reference, force=args.force, workers=args.workers, settings=settings)
+                      reference=args.reference, force=args.force, workers=args.workers, settings=settings,
+                      ct=args.ct, scanned_box=args.scanned_box)
     say(f"bundle: {patient.path}  states: {', '.join(patient.states)} (reference {patient.reference})"
           f"  label map: {patient.label_map_name}")
+    for state in patient.states:
+        box = patient.scanned_box(state)
+        if box is not None:
+            say(f"  {state:>10} scanned region: {box.source}")
     for state in patient.states:
         for organ in patient.organs:
             info = patient.mesh_info(state, organ)

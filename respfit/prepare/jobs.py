@@ -148,7 +148,8 @@ def _organ_mask(organ, source, masks, present, label_map, settings):
     return mask, source.geometry, None, None
 
 
-def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived, faces=None, near_points=None) -> dict:
+def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived, faces=None, near_points=None,
+                   box=None) -> dict:
     """Mesh one organ's mask (on the grid ``geometry``) into ``out_dir``; return its
     manifest record. Rib pieces under ``min_rib_volume_mm3`` are dropped and recorded,
     unless they lie within ``rib_keep_near_mm`` of ``near_points`` (the diaphragm's
@@ -180,14 +181,18 @@ def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived, fa
             from None
     del mask
     final, raw = made.surface, made.raw
+    if box is not None and not box.is_whole(source.geometry):  # cut by the scanned region inside the image
+        cut = set(faces) | set(box.touched_faces(final.vertices, source.geometry))
+        faces = [f for f in surf.FACES if f in cut]
     quality = surf.mesh_quality(final)
     distance = surf.distance_to_raw(final, raw)
     rel = bundle.surface_path(source.name, organ)
     bundle.write_surface(Path(out_dir) / rel, final)
     warnings = []
     if faces:
-        warnings.append(f"{organ} touches the border of the image in state {source.name!r} "
-                        f"({', '.join(faces)}): its surface is closed along the border, the organ may be cut off")
+        warnings.append(f"{organ} touches the border of the {'scanned region' if box is not None else 'image'} in "
+                        f"state {source.name!r} ({', '.join(faces)}): its surface is closed along the border, the "
+                        "organ may be cut off")
     return {
         "file": rel, **quality, "raw_vertices": int(len(raw.vertices)), "raw_faces": int(len(raw.faces)),
         "components": components.to_json(), "raw_distance": distance, "touches_border": bool(faces),
@@ -200,7 +205,7 @@ def _organ_surface(organ, source, mask, geometry, settings, out_dir, derived, fa
 
 
 def state_surfaces(source: StateSource, label_map: LabelMap, names: tuple[str, ...],
-                   settings: PrepareSettings, out_dir: str, reference: bool = True) -> dict:
+                   settings: PrepareSettings, out_dir: str, reference: bool = True, box=None) -> dict:
     """Worker: all surfaces of one state, written into ``out_dir``; returns the reports.
 
     The label values present are checked against ``label_map`` first
@@ -208,7 +213,9 @@ def state_surfaces(source: StateSource, label_map: LabelMap, names: tuple[str, .
     (the fixed boundary of the model), so in other states (``reference`` false) the
     ribs are meshed when they can be, and otherwise recorded as absent with a warning
     (``file`` None), never an error. Organs are meshed in the table's order, so the
-    diaphragm's surface exists when the ribs it is anchored to are chosen."""
+    diaphragm's surface exists when the ribs it is anchored to are chosen. ``box``: the
+    state's scanned region (:class:`respfit.field_of_view.ScannedBox`; None: the grid),
+    whose faces inside the image an organ may be cut by too."""
     start = time.perf_counter()
     labels = read_labels(source)
     masks = OrganMasks(labels, label_map)
@@ -223,7 +230,8 @@ def state_surfaces(source: StateSource, label_map: LabelMap, names: tuple[str, .
                 if anchored else None)
         try:
             mask, geometry, faces, derived = _organ_mask(organ, source, masks, present, label_map, settings)
-            reports[organ] = _organ_surface(organ, source, mask, geometry, settings, out_dir, derived, faces, near)
+            reports[organ] = _organ_surface(organ, source, mask, geometry, settings, out_dir, derived, faces, near,
+                                            box)
         except InputError as exc:
             if reference or organ not in REFERENCE_ONLY_ORGANS:
                 raise
@@ -234,7 +242,7 @@ def state_surfaces(source: StateSource, label_map: LabelMap, names: tuple[str, .
                 "time_s": round(time.perf_counter() - t0, 3),
             }
     return {"state": source.name, "organs": reports, "present_labels": present,
-            "time_s": round(time.perf_counter() - start, 3)}
+            "scanned_box": None if box is None else box.to_json(), "time_s": round(time.perf_counter() - start, 3)}
 
 
 def organ_tetrahedra(organ: str, out_dir: str, surface_rel: str, settings: PrepareSettings) -> dict:
@@ -311,10 +319,11 @@ class InlineExecutor:
         pass
 
 
-def run_jobs(pool, sources, label_map, organs, settings, staging, reference):
+def run_jobs(pool, sources, label_map, organs, settings, staging, reference, boxes=None):
     tet_organs = [o for o in organs if o in TETRAHEDRAL_ORGANS]
+    boxes = boxes or {}
     state_futures = {submit_quietly(pool, state_surfaces, s, label_map, organs, settings, str(staging),
-                                    s.name == reference): s for s in sources}
+                                    s.name == reference, boxes.get(s.name)): s for s in sources}
     state_reports: dict = {}
     tet_futures: dict = {}
     pending = set(state_futures)

@@ -62,7 +62,9 @@ def build_manifest(sources, label_map, choice, organs, reference, settings, stat
         "settings": asdict(settings),
         "meshes": {s: state_reports[s]["organs"] for s in states},
         "field_of_view": {s.name: {"extent": s.geometry.extent_json(),
-                                   "border_faces": {o: r["border_faces"] for o, r in state_reports[s.name]["organs"].items()}}
+                                   "border_faces": {o: r["border_faces"] for o, r in state_reports[s.name]["organs"].items()},
+                                   **({"scanned_box": state_reports[s.name]["scanned_box"]}
+                                      if state_reports[s.name].get("scanned_box") else {})}
                           for s in sources},
         "reference_only_organs": [o for o in REFERENCE_ONLY_ORGANS if o in organs],
         "tetrahedra": tet_reports,

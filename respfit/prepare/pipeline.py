@@ -51,10 +51,54 @@ def _resolve_organs(organs: Sequence[str], label_map: LabelMap) -> tuple[str, ..
     return tuple(o for o in MESHED_ORGANS if o in organs)  # the table's order, whatever order they were given in
 
 
+def scanned_boxes(inputs, sources, *, ct=None, box_mm=None) -> dict:
+    """``{state: ScannedBox}`` from the CT images (one per input, in the inputs' order)
+    or one world-mm box; empty when neither is given. Every CT must be on its labels'
+    grid."""
+    from ..field_of_view import scanned_box_of_ct, scanned_box_of_world
+    from ..imaging import extract_phase, read_file
+
+    if ct is not None and box_mm is not None:
+        raise InputError("--ct and --scanned-box: give one (the CT finds the scanned region, or the box says it)")
+    if box_mm is not None:
+        return {s.name: scanned_box_of_world(box_mm, s.geometry) for s in sources}
+    if ct is None:
+        return {}
+    ct = [Path(c) for c in ([ct] if isinstance(ct, (str, os.PathLike)) else ct)]
+    if len(ct) != len(inputs):
+        raise InputError(f"--ct: {len(ct)} CT image(s) for {len(inputs)} label input(s); give one CT per label "
+                         "volume, in the same order (a 4D CT for a 4D label file)")
+    by_input = {Path(i).resolve(): c for i, c in zip(inputs, ct)}
+    boxes, opened = {}, {}
+    for source in sources:
+        path = by_input[Path(source.path).resolve()]
+        if not path.exists():
+            raise InputError(f"--ct {path}: no such file or folder")
+        if path not in opened:
+            opened = {path: read_file(path)}  # one CT in memory at a time
+        image = opened[path]
+        if source.phase is not None:
+            if image.GetDimension() != 4 or image.GetSize()[3] <= source.phase:
+                raise InputError(f"--ct {path}: is not a 4D CT with phase {source.phase} of {source.where}")
+            image = extract_phase(image, source.phase)
+        from ..imaging import ImageGeometry
+
+        diff = source.geometry.difference(ImageGeometry.of(image))
+        if diff:
+            raise InputError(f"--ct {path}: is not on the grid of its labels {source.where} ({diff}); give the CT "
+                             "the labels were segmented from")
+        import SimpleITK as sitk
+
+        boxes[source.name] = scanned_box_of_ct(sitk.GetArrayViewFromImage(image), source=f"CT {path.name}")
+        log.info("%s: %s", source.name, boxes[source.name].source)
+    return boxes
+
+
 def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | None = None, *,
             labels: str | os.PathLike | None = None, organs: Sequence[str] = MESHED_ORGANS,
             reference: str | None = None, force: bool = False, workers: int | None = None,
-            settings: PrepareSettings | None = None) -> "bundle.Patient":
+            settings: PrepareSettings | None = None, ct: Sequence[str | os.PathLike] | None = None,
+            scanned_box: Sequence[float] | None = None) -> "bundle.Patient":
     """Prepare a patient bundle from label volumes; return it loaded.
 
     inputs : one label volume per breathing state (or one 4D file); the first state is
@@ -66,6 +110,12 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
       a JSON/TOML label-map file. A preset the values do not fit is an InputError.
     workers : processes (default :func:`respfit.prepare.jobs.prepare_workers`: the usable cores, capped by a
       memory estimate per job); 1 runs inline.
+    ct : the CT images the labels were segmented from, one per input in the same order
+      (a 4D CT for a 4D label file): each state's scanned region is found from its CT
+      (:func:`respfit.field_of_view.scanned_box_of_ct`: padding slabs left out), and an
+      organ cut by it is treated as cut by the image's border.
+    scanned_box : or the scanned region as one world-mm box ``(x0, y0, z0, x1, y1, z1)``
+      (LPS) for every state.
     """
     if isinstance(inputs, (str, os.PathLike)):
         inputs = [inputs]  # one file (a single state, or a 4D series)
@@ -90,6 +140,7 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
     elif reference not in names:
         raise InputError(f"--reference {reference!r} is not a state of the inputs; the states are {', '.join(names)}")
     sources.sort(key=lambda s: s.name != reference)  # reference first, the rest in input order
+    boxes = scanned_boxes(inputs, sources, ct=ct, box_mm=scanned_box)  # before any writing
     with lock_output(output, what="the bundle being prepared"):  # one prepare per output at a time
         remove_stale_staging(output)
         t_start = time.perf_counter()
@@ -117,7 +168,8 @@ def prepare(inputs: Sequence[str | os.PathLike], output: str | os.PathLike | Non
                                            initializer=init_worker)
                     if workers > 1 else InlineExecutor())
             try:
-                state_reports, tet_reports = run_jobs(pool, readable, label_map, organs, settings, staging, reference)
+                state_reports, tet_reports = run_jobs(pool, readable, label_map, organs, settings, staging, reference,
+                                                  boxes)
             except BaseException as exc:
                 # the jobs still running write into the staging folder, which is removed on the
                 # way out: wait for them (not waiting left it behind, half-written), or end them
