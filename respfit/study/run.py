@@ -39,6 +39,7 @@ from .tasks import (
     finished_run,
     prepare_patient,
     run_fit,
+    warm_kernels,
 )
 
 __all__ = ["STUDY_FILE", "StudyError", "StudyResult", "run_study", "security_from"]
@@ -344,8 +345,14 @@ def _execute(client, spec, directory, tasks_by_patient, to_prepare, finished, ev
     progress = StudyProgress(0, running=running, every_s=every_s)
     progress.pending_patients = len(to_prepare)
 
+    warm: list = []  # the one task compiling the kernels, which every run waits for
+
     def submit_runs(tasks):
         todo = [t for t in tasks if t.run_id not in finished]
+        if todo and not warm:
+            key = f"respfit-warm-up-{tag}"
+            warm.append(client.submit(warm_kernels, todo[0].bundle, todo[0].state, todo[0].problem, key=key,
+                                      retries=RETRIES, pure=False, priority=3))
         progress.add(len(tasks))
         progress.skipped += len(tasks) - len(todo)
         # reference runs first: their dependants wait for them
@@ -355,7 +362,7 @@ def _execute(client, spec, directory, tasks_by_patient, to_prepare, finished, ev
                 ref = finished.get(t.reference) or futures[t.reference]
             key = f"respfit-run-{t.run_id}-{tag}"
             ours.add(key)
-            fut = client.submit(run_fit, t, ref, key=key, retries=RETRIES, pure=False,
+            fut = client.submit(run_fit, t, ref, warm[0], key=key, retries=RETRIES, pure=False,
                                 priority=1 if t.reference is None else 0)
             futures[t.run_id] = fut
             kind[fut] = ("run", t.run_id, None)

@@ -18,7 +18,8 @@ from pathlib import Path
 
 from ..errors import InputError, RespfitError
 
-__all__ = ["EndWithParent", "bundle_dir", "bundle_ready", "finished_run", "prepare_patient", "run_fit"]
+__all__ = ["EndWithParent", "bundle_dir", "bundle_ready", "finished_run", "prepare_patient", "run_fit",
+           "warm_kernels"]
 
 log = logging.getLogger("respfit.study")
 
@@ -136,11 +137,22 @@ def _quiet(line: str) -> None:
     log.debug(line)
 
 
-def run_fit(task, reference_run: dict | None) -> dict:
+def warm_kernels(bundle, state: str, options) -> float:
+    """Compile (or load from the cache) every kernel a fit of this problem uses, in
+    this worker (:func:`respfit.warmup.warm_up`): the study's first task, which every
+    run waits for, so that one worker compiles into the kernel cache and the others
+    load from it instead of each compiling the same. Returns seconds."""
+    from ..warmup import warm_up
+
+    return warm_up(bundle, state, options=options, workers=1, report=log.info)
+
+
+def run_fit(task, reference_run: dict | None, kernels_ready=None) -> dict:
     """Run one seeded fit in this worker (one process: ``workers=1``) and write its
     result file; return its RUN record (what a dependent fairness run reads).
 
-    ``reference_run``: the RUN record of the reference run, for fairness runs."""
+    ``reference_run``: the RUN record of the reference run, for fairness runs.
+    ``kernels_ready``: the result of :func:`warm_kernels` (a dependency, unused)."""
     from dataclasses import replace
 
     from ..fit import FitPlan, checkpoint_dir, fit
