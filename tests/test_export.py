@@ -293,3 +293,18 @@ def test_bad_input_is_one_line_and_writes_nothing(phantom_fit, tmp_path, capsys)
     assert "already exists" in capsys.readouterr().err
     assert main(["export", str(fit), "-o", str(tmp_path / "c"), "--frames", "1"]) == 2
     assert "--frames" in capsys.readouterr().err
+
+
+def test_labels_without_a_diaphragm_have_it_derived_for_the_overlap(tmp_path):
+    """TotalSegmentator-style labels (no diaphragm class): the warped-label overlap
+    derives the diaphragm as prepare does, on prepare's own grid."""
+    ph, bundle, fit = tmp_path / "ph", tmp_path / "bundle", tmp_path / "fit.json"
+    assert main(["-q", "phantom", "--scale", "0.25", "--label-map", "totalsegmentator", "-o", str(ph)]) == 0
+    assert main(["-q", "prepare", str(ph / "inhale.nii.gz"), str(ph / "exhale.nii.gz"), "-o", str(bundle),
+                 "--workers", "1", "--diaphragm-max-gap", "25"]) == 0  # the quarter-scale grid leaves a wider gap
+    assert main(["-q", "fit", str(bundle), "--budget", "60", "--workers", "1", "-o", str(fit),
+                 "--set", "population_size=20"]) == 0
+    assert main(["-q", "export", str(fit), "-o", str(tmp_path / "x"), "--spacing", "6"]) == 0
+    overlap = json.loads((tmp_path / "x" / "export.json").read_text())["states"]["exhale"]["overlap"]
+    assert "skipped" not in overlap, overlap
+    assert 0 < overlap["diaphragm"]["no_motion"]["dice"] < 1 and 0 < overlap["diaphragm"]["warped"]["dice"] <= 1

@@ -89,7 +89,6 @@ def state_masks(patient, state: str, organs, *, checked: dict | None = None) -> 
         raise LabelsUnavailable(f"{path}: is not on the bundle's image grid ({diff})")
     labels = sitk.GetArrayViewFromImage(image)
     label_map = LabelMap.from_json(manifest["label_map"])
-    spacing_zyx = tuple(reversed(patient.geometry.spacing))
     settings = manifest.get("settings", {})
     out = {}
     for organ in organs:
@@ -100,9 +99,11 @@ def state_masks(patient, state: str, organs, *, checked: dict | None = None) -> 
             above = np.isin(labels, [v for o in derived[0] for v in label_map.values(o)])
             below = np.isin(labels, [v for o in derived[1] for v in label_map.values(o)])
             try:
-                mask = derive_diaphragm(above, below, spacing_zyx,
+                mask = derive_diaphragm(above, below, patient.geometry,
                                         thickness_mm=float(settings.get("diaphragm_thickness_mm", 5.0)),
-                                        max_gap_mm=float(settings.get("diaphragm_max_gap_mm", 15.0)))
+                                        max_gap_mm=float(settings.get("diaphragm_max_gap_mm", 15.0)),
+                                        voxels_across=int(settings.get("diaphragm_voxels_across", 4)),
+                                        sigma_voxels=float(settings.get("sigma_voxels", 0.8))).label_mask
             except InputError as exc:
                 raise LabelsUnavailable(f"{path}: {exc}") from None
         out[organ] = mask
