@@ -33,7 +33,6 @@ from typing import TYPE_CHECKING, Callable
 
 from ._io import atomic_write_json, check_output
 from ._validation import choice, known_keys, whole_number
-from .baseline import rigid_translation
 from ._version import __version__
 from ._lock import OutputLock
 from .checkpoints import CheckpointStore, checkpoint_dir, read_header
@@ -311,7 +310,7 @@ def _fit_states(patient, states, terms, header, *, output, problem, name, settin
                                     evaluator=evaluator)
             result["objectives"] = list(rp.objective_names)
             identity = rp.identity_report()
-            rigid = rigid_translation(rp)  # the baseline beside no motion
+            rigid = rp.rigid_translation()  # the baseline beside no motion
             for r in range(plan.runs):
                 key = RunKey(state, r, plan.seed + r)
                 record = store.finished(key.slug) if if_exists == "resume" else None

@@ -30,9 +30,11 @@ bit-identical whichever evaluator runs it.
 
 from __future__ import annotations
 
+import collections
 import functools
 import hashlib
 import json
+import threading
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -221,9 +223,6 @@ class RespirationProblem:
 
     def __init__(self, patient, state: str, *, options: ProblemOptions | None = None,
                  scalarization: dict | None = None, evaluator=None):
-        from .model.parameters import DEFAULT_SPACE, ParameterSpace
-        from .model.respiration import RespirationModel
-
         if not isinstance(patient, Patient):
             raise InputError(f"patient: expected a loaded bundle (respfit.load_patient(path)), got {type(patient).__name__}")
         options = ProblemOptions() if options is None else options
@@ -235,8 +234,12 @@ class RespirationProblem:
         self.patient = patient
         self.state = state
         self.options = options
-        self.space = ParameterSpace(options.ranges) if options.ranges else DEFAULT_SPACE
-        self.model = RespirationModel.from_patient(patient, space=self.space, **options.model_settings)
+        core = _core(patient, state, options)  # built once per process for the same problem
+        self.space, self.model, self.targets = core.space, core.model, core.targets
+        #: per organ, the target's field of view (None: the organ touches no image border,
+        #: or the rule is off)
+        self.fields_of_view, self.metrics = core.fields_of_view, core.metrics
+        self._core = core
         #: the organs whose E_RMS are the objective columns, in the model's order
         self.objective_names = tuple(self.model.organs)
         self.n_objectives = len(self.objective_names)
@@ -247,15 +250,6 @@ class RespirationProblem:
             scalarization=scalarization_record(given, self.scalarization, self.objective_names),
             bundle_manifest_sha256=patient.manifest_sha256, objectives=self.objective_names)
         self.violation_penalty = options.violation_penalty
-        kw = {} if options.metric_rule is None else {"rule": options.metric_rule}
-        self.targets = {o: patient.surface(state, o) for o in self.objective_names}
-        #: per organ, the target's field of view (None: the organ touches no image border,
-        #: or the rule is off)
-        self.fields_of_view = {o: FieldOfView.of_target(patient, state, o) if options.field_of_view else None
-                               for o in self.objective_names}
-        self.metrics = {o: SurfaceMetric(self.model.surfaces[o].faces, self.targets[o],
-                                         field_of_view=self.fields_of_view[o], **kw)
-                        for o in self.objective_names}
         self.bounds = np.asarray(self.space.bounds, dtype=np.float64)
         self.name = f"{patient.path.name}/{state}"
         #: how :meth:`evaluate` runs a batch: None, this process (:meth:`errors_of_rows`)
@@ -323,6 +317,15 @@ class RespirationProblem:
         return {o: (self.model.surfaces[o].with_vertices(vertices[o]), self.metrics[o].vertex_distances(vertices[o]))
                 for o in self.objective_names}
 
+    def rigid_translation(self) -> dict:
+        """The best rigid translation of each organ (:func:`respfit.baseline.rigid_translation`),
+        computed once per problem and kept with it."""
+        if self._core.rigid is None:
+            from .baseline import rigid_translation
+
+            self._core.rigid = rigid_translation(self)
+        return self._core.rigid
+
     def identity_errors(self) -> np.ndarray:
         """``(k,)`` identity E_RMS (mm), one per objective organ."""
         rep = self.identity_report()
@@ -351,6 +354,55 @@ class RespirationProblem:
 
     def __repr__(self) -> str:
         return f"RespirationProblem({self.name!r}, objectives={list(self.objective_names)})"
+
+
+@dataclass
+class _Core:
+    """What a problem builds from the patient, the state and the options alone: the
+    parameter space, the respiration model, the targets, their fields of view and
+    metrics (read-only once built), and the rigid baseline once computed."""
+
+    space: object
+    model: object
+    targets: dict
+    fields_of_view: dict
+    metrics: dict
+    rigid: dict | None = None
+
+
+#: Problems' cores built in this process, newest last: a study's worker runs many fits
+#: of one problem, and a fit's problem is otherwise rebuilt (a second or two) each time.
+_CORES: "collections.OrderedDict[str, _Core]" = collections.OrderedDict()
+_CORES_LOCK = threading.Lock()
+KEEP_CORES = 4
+
+
+def _core(patient, state: str, options: ProblemOptions) -> _Core:
+    """The core of (patient, state, options), built once per process and kept (the
+    :data:`KEEP_CORES` newest); the weighting options do not change it."""
+    from .model.parameters import DEFAULT_SPACE, ParameterSpace
+    from .model.respiration import RespirationModel
+
+    shaping = {k: v for k, v in options.to_dict().items() if k not in ("alpha", "adaptive_rule", "weights")}
+    key = json.dumps([str(patient.path.resolve()), patient.manifest_sha256, state, shaping,
+                      f"{RespirationModel.__module__}.{RespirationModel.__qualname__}:{id(RespirationModel)}"],
+                     sort_keys=True)
+    with _CORES_LOCK:
+        core = _CORES.get(key)
+        if core is not None:
+            _CORES.move_to_end(key)
+            return core
+        space = ParameterSpace(options.ranges) if options.ranges else DEFAULT_SPACE
+        model = RespirationModel.from_patient(patient, space=space, **options.model_settings)
+        targets = {o: patient.surface(state, o) for o in model.organs}
+        fields = {o: FieldOfView.of_target(patient, state, o) if options.field_of_view else None for o in model.organs}
+        kw = {} if options.metric_rule is None else {"rule": options.metric_rule}
+        metrics = {o: SurfaceMetric(model.surfaces[o].faces, targets[o], field_of_view=fields[o], **kw)
+                   for o in model.organs}
+        core = _CORES[key] = _Core(space, model, targets, fields, metrics)
+        while len(_CORES) > KEEP_CORES:
+            _CORES.popitem(last=False)
+        return core
 
 
 def build_problem(spec: ProblemSpec | dict, *, evaluator=None, verify_hashes: bool = False,

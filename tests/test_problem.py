@@ -206,3 +206,16 @@ def test_a_violation_penalty_adds_each_organs_link_violation(toy_bundle, problem
     for bad in (float("inf"), -0.5, True, "1"):  # one rule for the spec read back from a result, too
         with pytest.raises(InputError, match="violation_penalty: expected a number >= 0"):
             ProblemSpec.from_dict({**penalised.spec.to_dict(), "violation_penalty": bad})
+
+
+def test_a_problem_is_built_once_per_process_and_its_weighting_does_not_rebuild_it(toy_bundle):
+    from respfit.problem import ProblemOptions
+
+    first = RespirationProblem(toy_bundle, "exhale")
+    again = RespirationProblem(toy_bundle, "exhale", options=ProblemOptions(alpha=0.5),
+                               scalarization={"kind": "weighted-sum", "weights": {"diaphragm": 1.0, "liver": 1.0}})
+    assert again.model is first.model and again.metrics is first.metrics  # shared, not rebuilt
+    assert list(again.scalarization.weights) == [1.0, 1.0] and list(first.scalarization.weights) != [1.0, 1.0]
+    smooth = RespirationProblem(toy_bundle, "exhale", options=ProblemOptions(model_settings={"membership": "smooth"}))
+    assert smooth.model is not first.model and smooth.model.settings.membership == "smooth"
+    assert again.rigid_translation() is first.rigid_translation()  # the baseline too, once
