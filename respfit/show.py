@@ -72,6 +72,7 @@ def fov_text(entry: dict) -> str:
 def summary_text(result: dict) -> str:
     """A readable, multi-line summary of a result dict (respfit-fit/2)."""
     from .model.parameters import NAMES
+    from .results import worse_than_no_motion
 
     opt = result["optimizer"]
     organs = list(result["objectives"])
@@ -92,12 +93,20 @@ def summary_text(result: dict) -> str:
         lines.append("")
         lines.append(f"{r['state']} run {r['run'] + 1} (seed {r['seed']}): {r['evaluations']} evaluations, "
                      f"{r['generations']} generations, {r['wall_time_s']:.1f} s, stopped by {r['stop_reason']}")
-        lines.append(f"  {'organ':<10} {'E_RMS mm':>9} {'mean mm':>9} {'Hausdorff mm':>13}   {'no motion E_RMS':>15}"
-                     f"   {'left out':>8}")
+        lines.append(f"  {'organ':<10} {'E_RMS':>7} {'mean':>7} {'Hausdorff':>9} | {'no motion':>9} "
+                     f"{'translation':>11} | {'left out':>8}   (mm)")
+        rigid = r.get("rigid_translation") or {}
         for organ in organs:
             b, i = r["best"][organ], r["identity"][organ]
-            lines.append(f"  {organ:<10} {b['rms_mm']:9.3f} {b['mean_mm']:9.3f} {b['hausdorff_mm']:13.3f}"
-                         f"   {i['rms_mm']:15.3f}   {fov_text(b)}")
+            t = f"{rigid[organ]['rms_mm']:11.3f}" if organ in rigid else f"{'-':>11}"
+            lines.append(f"  {organ:<10} {b['rms_mm']:7.3f} {b['mean_mm']:7.3f} {b['hausdorff_mm']:9.3f} | "
+                         f"{i['rms_mm']:9.3f} {t} | {fov_text(b)}")
+        if rigid:
+            lines.append("  (E_RMS of no motion and of each organ's best rigid translation: the baselines to beat)")
+        worse = worse_than_no_motion(r)
+        if worse:
+            lines.append(f"  WORSE THAN NO MOTION on {', '.join(worse)}: the fit found no better shape in "
+                         f"{r['evaluations']} evaluations; fit again with a larger --budget")
         if r.get("weights_final"):
             lines.append("  final weights: " + ", ".join(f"{o} {r['weights_final'][o]:.4f}" for o in organs
                                                           if o in r["weights_final"]))
@@ -206,7 +215,7 @@ def show(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, bundle: 
                 write_error_map(tmp / state / f"{organ}.ply", surface, d, vmax=vmax)
                 written.append(out_dir / state / f"{organ}.ply")
             r = chosen[state]
-            render_error_maps(tmp / state / "error_maps.png", before_after_panels(before, after, organs),
+            render_error_maps(tmp / state / "error_maps.png", before_after_panels(before, after, organs, r),
                               ncols=len(organs), vmax=vmax,
                               title=f"{state}: run {r['run'] + 1} (seed {r['seed']}), {result['optimizer']['name']}")
             written.append(out_dir / state / "error_maps.png")

@@ -41,6 +41,7 @@ def build_manifest(sources, label_map, choice, organs, reference, settings, stat
         warnings.append(f"one breathing state only ({states[0]}): 'respfit fit' needs a second state to match; "
                         "prepare again with one label volume per state (or a 4D file)")
     warnings += [w for s in states for r in state_reports[s]["organs"].values() for w in r["warnings"]]
+    warnings += [r["warning"] for r in tet_reports.values() if r.get("warning")]
     unique_inputs = {}
     for s in sources:
         unique_inputs.setdefault(str(s.path.resolve()), s.sha256)
@@ -61,7 +62,9 @@ def build_manifest(sources, label_map, choice, organs, reference, settings, stat
         "settings": asdict(settings),
         "meshes": {s: state_reports[s]["organs"] for s in states},
         "field_of_view": {s.name: {"extent": s.geometry.extent_json(),
-                                   "border_faces": {o: r["border_faces"] for o, r in state_reports[s.name]["organs"].items()}}
+                                   "border_faces": {o: r["border_faces"] for o, r in state_reports[s.name]["organs"].items()},
+                                   **({"scanned_box": state_reports[s.name]["scanned_box"]}
+                                      if state_reports[s.name].get("scanned_box") else {})}
                           for s in sources},
         "reference_only_organs": [o for o in REFERENCE_ONLY_ORGANS if o in organs],
         "tetrahedra": tet_reports,
