@@ -3,8 +3,12 @@
 The public API is short; each name is imported on first use so that
 ``import respfit`` stays fast.
 
-- :func:`load_patient` reads and validates a patient bundle written by
-  ``respfit prepare`` (:func:`prepare`).
+- :func:`prepare` turns label volumes into a patient bundle; :func:`load_patient`
+  reads and validates one.
+- :func:`respfit.fit.fit` fits the respiration model to a bundle's states: the
+  problem's :class:`ProblemOptions`, an optimiser, a :class:`FitPlan` of the runs.
+- :func:`respfit.export.export` writes a fit's motion as displacement fields, glTF and
+  ParaView files.
 - :func:`optimize` runs any registered optimiser on a Python objective.
 """
 
@@ -19,6 +23,8 @@ _LAZY = {
     "load_patient": "respfit.patient",
     "Patient": "respfit.patient",
     "prepare": "respfit.prepare",
+    "FitPlan": "respfit.fit",
+    "ProblemOptions": "respfit.problem",
     "optimize": "respfit.optimizers",
 }
 
