@@ -83,8 +83,11 @@ def test_installed_example_is_listed_by_respfit_optimizers(plugin_env):
     out = subprocess.run([str(python), "-m", "respfit", "optimizers"], check=True, capture_output=True,
                          text=True).stdout
     line = next(ln for ln in out.splitlines() if ln.startswith("one-fifth"))
-    assert "respfit-onefifth 0.1.0" in line and " ok " in line
-    assert any(ln.startswith("adaptive-ea") and " ok " in ln for ln in out.splitlines())
+    assert "respfit-onefifth 0.1.0" in line and "status" not in out  # every optimiser loaded: no status column
+    wide = subprocess.run([str(python), "-m", "respfit", "-v", "optimizers"], check=True, capture_output=True,
+                          text=True).stdout
+    assert any(ln.startswith("one-fifth") and " ok " in ln for ln in wide.splitlines())
+    assert any(ln.startswith("adaptive-ea") and " ok " in ln for ln in wide.splitlines())
     detail = subprocess.run([str(python), "-m", "respfit", "optimizers", "one-fifth"], check=True,
                             capture_output=True, text=True).stdout
     assert "fitness by default: the plain weighted sum" in detail and "min_step" in detail

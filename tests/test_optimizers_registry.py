@@ -131,8 +131,12 @@ def test_cli_lists_broken_plugins_with_their_reason(plugins_on_path, capsys):
     assert main(["optimizers"]) == 0
     out = capsys.readouterr().out
     line = next(ln for ln in out.splitlines() if ln.startswith("broken-one"))
-    assert "broken-plugin 1.0" in line and "broken" in line and "no_such_module_xyz" in line
-    assert any(ln.startswith("coordinate") and " ok " in ln for ln in out.splitlines())
+    assert "broken-plugin 1.0" in line and " broken " in line and "not loaded" in line
+    assert all(len(ln) <= 80 for ln in out.splitlines())
+    assert main(["-v", "optimizers"]) == 0  # the whole reason in the wide table
+    wide = capsys.readouterr().out
+    assert any(ln.startswith("broken-one") and "no_such_module_xyz" in ln for ln in wide.splitlines())
+    assert any(ln.startswith("coordinate") and " ok " in ln for ln in wide.splitlines())
     assert main(["optimizers", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert {r["name"]: r["status"] for r in rows}["not-an-optimizer"] == "invalid"

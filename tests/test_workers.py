@@ -134,7 +134,7 @@ def test_killed_fit_leaves_no_process(bundle):
     # killed mid-fit, its two workers evaluating a generation
     cmd = _Command(["fit", str(bundle), "--workers", "2", "--budget", "100000", "-o", "killed-fit.json"],
                    cwd=bundle.parent)
-    cmd.wait_for(lambda: any(" gen " in line for line in cmd.lines), "first generation")
+    cmd.wait_for(lambda: any(" evals, " in line for line in cmd.lines), "first generation")
     assert _workers_of(cmd) == 2, cmd.children()
     cmd.kill()
     left = cmd.survivors()
@@ -144,7 +144,7 @@ def test_killed_fit_leaves_no_process(bundle):
 @pytest.mark.slow
 def test_killed_demo_leaves_no_process(tmp_path):
     cmd = _Command(["demo", "-o", "demo", "--workers", "2"], cwd=tmp_path)
-    cmd.wait_for(lambda: any(" gen " in line for line in cmd.lines), "the demo's first generation")
+    cmd.wait_for(lambda: any(" evals, " in line for line in cmd.lines), "the demo's first generation")
     cmd.kill()
     left = cmd.survivors()
     assert not left, _say(left)
