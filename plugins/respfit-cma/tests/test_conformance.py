@@ -3,6 +3,6 @@
 from respfit.testing import parametrize_with_checks
 
 
-@parametrize_with_checks(["cma", ("cma", {"restart_mode": "bipop", "boundary": "penalty"})])
+@parametrize_with_checks(["cma", ("cma", {"restart_mode": "bipop", "boundary": "transform"})])
 def test_conformance(optimizer, check):
     check(optimizer)
