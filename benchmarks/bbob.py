@@ -15,18 +15,29 @@ incpopsize: respfit-cma's resolved settings, converted to bbob's units):
   pycma on respfit's unit cube, bounds handled as the plugin's ``boundary`` setting
   says;
 - ``fmin2``: ``cma.fmin2(f, x0, sigma0 * 10, {"bounds": [-5, 5], "BoundaryHandler":
-  the same handler, ...}, restarts=..., bipop=...)``: pycma's own restart loop in
-  bbob's own coordinates, with the same bound handling;
+  the same handler, "tolfun": ..., "tolx": ... * 10, ...}, restarts=..., bipop=...)``:
+  pycma's own restart loop in bbob's own coordinates, with the same bound handling
+  (respfit-cma's ``BoundPenalty`` for ``boundary="penalty"``: pycma 4's own computes no
+  penalty) and tolerances. respfit-cma's ``stagnation`` rule has no fmin2 equivalent;
+  on this suite it changes no cell of the table;
 - ``fmin2, no bounds`` (``--unbounded``): fmin2 without bounds, as COCO's pycma
   examples run it (bbob's optimum lies in [-4, 4]^D; only the evaluated points may
   leave the box), to show what the bound handling itself costs.
 
 Seeds are fixed (run r of function f uses seed ``1000 * f + r`` on every side), so
 the table is reproducible bit for bit; the two sides differ in their random streams.
+One run per function is not enough to compare two methods: a single run's fraction
+over the 24 functions spread from 0.52 to 0.65 for one method (measured), so the
+default is 5 runs per cell, and the summary gives the range of a single run's
+fraction and the standard error of the difference.
 
     python benchmarks/bbob.py [--dimension 10] [--budget-factor 1000] [--functions 1-24]
-        [--instance 1] [--runs 1] [--modes ipop,bipop] [--unbounded] [--workers N]
-        [--set key=value ...]
+        [--instance 1] [--runs 5] [--modes ipop,bipop] [--methods respfit-cma,fmin2]
+        [--unbounded] [--workers N] [--set key=value ...] [--json FILE]
+
+The default (24 functions x 2 restart modes x 2 methods x 5 runs = 480 runs of
+10,000 evaluations) took 8-19 minutes on 2 shared cores (720 runs with --unbounded: 12-16),
+peak memory 0.4 GiB; ``--runs 1`` about a fifth of that.
 
 ``--set`` passes a respfit-cma setting (e.g. ``--set boundary=penalty``); fmin2 gets
 its equivalent. Needs the COCO package ``coco-experiment``, pycma and respfit-cma
@@ -250,6 +261,8 @@ def main() -> None:
           f"reached (of {n_t * args.runs} per cell)")
     print(f"respfit-cma {respfit_cma.__version__}, pycma {cma.__version__}; settings: "
           f"{json.dumps({k: v for k, v in settings.items() if k != 'restart_mode'})}")
+    print("fmin2 gets the same start rule, sigma0 (x 10), population, restarts, incpopsize, tolfun and tolx "
+          "(x 10); it has no equivalent of respfit-cma's stagnation setting")
     print(f"bounds [-5, 5]^D: respfit-cma maps them onto [0, 1]^D and gives pycma bounds=[0, 1] with "
           f"{boundary_text(settings)}; fmin2 gets bounds=[-5, 5] with {boundary_text(settings)}"
           + (f"; {UNBOUNDED!r} has no bounds (its points may leave [-5, 5]^D, where bbob is defined too)" if args.unbounded else ""))

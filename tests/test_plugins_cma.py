@@ -198,7 +198,7 @@ def test_a_run_evaluates_the_points_fmin2_evaluates_restarts_included(mode, boun
 
     from respfit_cma._bounds import BoundPenalty
 
-    opt = get_optimizer("cma", restart_mode=mode, restarts=6, boundary=boundary)
+    opt = get_optimizer("cma", restart_mode=mode, restarts=6, boundary=boundary, stagnation=0)  # fmin2 has no such rule
     run(opt, on_the_unit_cube(f, d), budget=budget, seed=seed)
     regimes = [r["regime"] for r in opt.runs]
     assert len(regimes) >= 4 and (mode == "ipop" or "small" in regimes)
@@ -319,6 +319,23 @@ def test_a_stagnating_fit_like_objective_restarts_and_each_run_is_recorded():
         assert rec.info["run_start"] == r["start_evaluation"] and rec.info["regime"] == r["regime"]
         assert rec.info["previous_stop"] == (runs[rec.info["run"] - 1]["stop"] if rec.info["run"] else None)
     assert res.history[-1].info["run_best"] == runs[-1]["best"]
+
+
+def test_a_run_whose_best_stops_improving_ends_after_stagnation_generations():
+    """A rugged objective: the population's fitness keeps its spread (tolfun never fires),
+    the run's best only rarely improves; ``stagnation`` generations after the last
+    improvement (by more than tolfun) the run ends and the next starts."""
+    w = np.random.default_rng(5).standard_normal(5)
+    f = lambda X: 1.0 + np.abs(np.sin(400.0 * X @ w))  # noqa: E731
+    opt = get_optimizer("cma", stagnation=40)
+    res = run(opt, on_the_unit_cube(f, 5), budget=3000, seed=0)
+    runs = [r for r in opt.runs if r["stop"] == "stagnation=40"]
+    assert len(runs) >= 2
+    for r in runs:
+        gens = [rec for rec in res.history if rec.info["run_start"] == r["start_evaluation"] and rec.batch > 1]
+        bests = np.array([rec.info["run_best"] for rec in gens])
+        improved = [i for i in range(1, len(bests)) if bests[i] < bests[:i].min() - 1e-6]
+        assert len(gens) - 1 - (improved[-1] if improved else 0) == 40
 
 
 def test_a_stepped_objective_ends_the_run_on_flat_fitness():

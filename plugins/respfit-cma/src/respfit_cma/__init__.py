@@ -31,7 +31,8 @@ Runs follow ``cma.fmin2``'s restart loop step for step:
   passes each run's evaluated options to the next.
 
 So with the same random draws a run evaluates bit for bit the points ``cma.fmin2``
-evaluates on the unit cube (tests/test_plugins_cma.py checks it, restarts included).
+evaluates on the unit cube, restarts included (tests/test_plugins_cma.py checks it),
+as long as the one rule fmin2 does not have, ``stagnation`` below, does not fire.
 
 Termination: pycma's criteria with pycma's defaults except ``tolfun``, which is
 1e-6 (fitness units) instead of 1e-11. In a respiration fit the fitness is an RMS
@@ -40,9 +41,17 @@ of its final value after 5,000 evaluations and spent 7,800 more making its fitne
 range smaller than 1e-11 mm. ``tolfun`` needs the generation's fitness range and the
 spread of the last ``10 + 30 d / popsize`` best values below it, so on a function
 converging steadily it fires well below ``tolfun`` itself (on COCO's bbob suite the
-1e-8 targets are still reached: benchmarks/bbob.py). Each run's facts (regime,
-population, start evaluation, best, why it ended) are in :attr:`CMA.runs` and in
-every generation's ``info()``.
+1e-8 targets are still reached: benchmarks/bbob.py).
+
+A run also ends when its best has not improved by more than ``tolfun`` for
+``stagnation`` generations (default: pycma's ``tolstagnation`` of the first run, 579
+for d = 15). pycma's own ``tolstagnation`` misses this while the population's median
+still improves: on phantom A (seed 2) the first run's best came at evaluation 1,464
+and the run went on converging elsewhere until tolfun ended it at 14,005; the rule
+ends it at 8,413, and the second run improves on it. On bbob it changes no target
+(benchmarks/bbob.py, 5 runs per function). Each run's facts (regime, population,
+start evaluation, best, why it ended) are in :attr:`CMA.runs` and in every
+generation's ``info()``.
 
 Randomness: pycma's ``seed`` option seeds numpy's global random state, which a
 checkpoint does not hold and other code may draw from. So pycma gets its normal
@@ -116,6 +125,10 @@ class CMA(Optimizer):
         Setting("tolfun", float, 1e-6,
                 "pycma's tolfun: a run ends when its generation's fitness values and its recent best ones "
                 "each span less than this (fitness units; pycma's default is 1e-11)", low=0.0),
+        Setting("stagnation", int, None,
+                "a run also ends when its best fitness has not improved by more than tolfun for this many "
+                "generations; none: pycma's tolstagnation of the first run, int(100 + 100 d^1.5 / popsize) "
+                "(579 for d = 15), 0: never", low=0, optional=True),
         Setting("tolx", float, 1e-11,
                 "pycma's tolx: a run ends when every coordinate's step is below this (fraction of the range)",
                 low=0.0),
@@ -146,6 +159,8 @@ class CMA(Optimizer):
         # d = 15, so its restarts have 24, 48, 97, ... solutions), not the integer pycma uses
         self._popsize0 = float(self._es.opts["popsize"])
         self._first_options = {k: self._es.opts[k] for k in FIRST_RUN_OPTIONS}
+        given = self.settings["stagnation"]
+        self._stagnation = int(self._first_options["tolstagnation"]) if given is None else given
 
     def _new_strategy(self, *, popsize, sigma_factor: float, maxiter):
         import cma
@@ -168,6 +183,7 @@ class CMA(Optimizer):
         if maxiter is not None:
             options["maxiter"] = maxiter
         es = cma.CMAEvolutionStrategy(x0, s["sigma0"] * sigma_factor, options)
+        self._reference = (math.inf, 0)  # (the run's best when it last improved by more than tolfun, generation)
         self._runs.append({"run": self._run, "regime": self._regime, "popsize": int(es.sp.popsize),
                            "sigma0": float(s["sigma0"] * sigma_factor), "start_evaluation": int(self.evaluations),
                            "evaluations": 0, "best": None, "stop": None})
@@ -200,6 +216,11 @@ class CMA(Optimizer):
         es = self._es
         es.tell(list(raw), [float(f) for f in fitness])
         stop = dict(es.stop())
+        reference, since = self._reference
+        if best < reference - self.settings["tolfun"]:
+            self._reference = (best, es.countiter)
+        elif not stop and self._stagnation and es.countiter - since >= self._stagnation:
+            stop = {"stagnation": self._stagnation}
         if stop:
             record["stop"] = ", ".join(f"{k}={v}" for k, v in stop.items())
             mean = es.to_phenotype(es.mean, copy=True, into_bounds=es.boundary_handler.repair)
