@@ -40,6 +40,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from ._validation import is_whole_number
 from .errors import BundleError, InputError
 from .geometry import Embedding, Surface, TetMesh
 from .imaging import ImageGeometry
@@ -240,6 +241,15 @@ class Patient:
         fov = self.manifest.get("field_of_view") or {}
         return tuple((fov.get(state) or {}).get("border_faces", {}).get(organ, ()))
 
+    def scanned_box(self, state: str):
+        """The scanned region of ``state``'s image (:class:`respfit.field_of_view.ScannedBox`),
+        or None when prepare had no CT or box for it (the whole grid)."""
+        from .field_of_view import ScannedBox
+
+        self.check_state(state)
+        entry = ((self.manifest.get("field_of_view") or {}).get(state) or {}).get("scanned_box")
+        return ScannedBox.from_json(entry) if entry else None
+
     def image_geometry(self, state: str) -> ImageGeometry:
         """The image grid of ``state`` (its field of view; every state shares one grid)."""
         self.check_state(state)
@@ -347,7 +357,7 @@ def _check_structure(where: Path, m: dict) -> None:
 
 
 def _is_count(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+    return is_whole_number(v) and v >= 0
 
 
 def _validate(path: Path, manifest: dict, digest: str, *, verify_hashes: bool) -> Patient:
@@ -356,10 +366,9 @@ def _validate(path: Path, manifest: dict, digest: str, *, verify_hashes: bool) -
         raise BundleError(f"{where}: is not a respfit bundle manifest (format {manifest.get('format') if isinstance(manifest, dict) else None!r})")
     version = manifest.get("format_version")
     if version != FORMAT_VERSION:
-        raise BundleError(
-            f"{where}: bundle format version {version!r}, but this respfit reads version {FORMAT_VERSION}; "
-            "prepare the bundle again with this respfit"
-        )
+        made = "records no format version (an early respfit's)" if version is None else f"is format version {version!r}"
+        raise BundleError(f"{where}: the bundle {made}, and this respfit reads version {FORMAT_VERSION}; "
+                          "prepare the bundle again with this respfit")
     for key in ("states", "reference", "organs", "tetrahedra", "meshes", "files", "image"):
         if key not in manifest:
             raise BundleError(f"{where}: lacks the {key!r} entry; the bundle is incomplete, prepare it again")

@@ -15,7 +15,10 @@ for people, flagging best values within 1% of a parameter range's bound;
   scale for every map of the fit;
 - for multi-objective runs (with a final front), ``<state>/pareto.png``: the front of
   the state's best run, its compromise, and the best points of the results given as
-  ``compare`` (e.g. single-objective optimisers on the same bundle).
+  ``compare`` (e.g. single-objective optimisers on the same bundle);
+- ``index.html``: the summary, the plots and an interactive 3D view, offline from the
+  folder (:mod:`respfit.report.viewer`), with the Dice and HD95 of the fit's export
+  when ``respfit export`` has written them beside the result.
 
 Every map is computed on the problem rebuilt from the run's own ``problem`` spec
 (model settings, parameter ranges, metric rule), so it shows the model that was fitted.
@@ -69,6 +72,7 @@ def fov_text(entry: dict) -> str:
 def summary_text(result: dict) -> str:
     """A readable, multi-line summary of a result dict (respfit-fit/2)."""
     from .model.parameters import NAMES
+    from .results import worse_than_no_motion
 
     opt = result["optimizer"]
     organs = list(result["objectives"])
@@ -89,12 +93,20 @@ def summary_text(result: dict) -> str:
         lines.append("")
         lines.append(f"{r['state']} run {r['run'] + 1} (seed {r['seed']}): {r['evaluations']} evaluations, "
                      f"{r['generations']} generations, {r['wall_time_s']:.1f} s, stopped by {r['stop_reason']}")
-        lines.append(f"  {'organ':<10} {'E_RMS mm':>9} {'mean mm':>9} {'Hausdorff mm':>13}   {'no motion E_RMS':>15}"
-                     f"   {'left out':>8}")
+        lines.append(f"  {'organ':<10} {'E_RMS':>7} {'mean':>7} {'Hausdorff':>9} | {'no motion':>9} "
+                     f"{'translation':>11} | {'left out':>8}   (mm)")
+        rigid = r.get("rigid_translation") or {}
         for organ in organs:
             b, i = r["best"][organ], r["identity"][organ]
-            lines.append(f"  {organ:<10} {b['rms_mm']:9.3f} {b['mean_mm']:9.3f} {b['hausdorff_mm']:13.3f}"
-                         f"   {i['rms_mm']:15.3f}   {fov_text(b)}")
+            t = f"{rigid[organ]['rms_mm']:11.3f}" if organ in rigid else f"{'-':>11}"
+            lines.append(f"  {organ:<10} {b['rms_mm']:7.3f} {b['mean_mm']:7.3f} {b['hausdorff_mm']:9.3f} | "
+                         f"{i['rms_mm']:9.3f} {t} | {fov_text(b)}")
+        if rigid:
+            lines.append("  (E_RMS of no motion and of each organ's best rigid translation: the baselines to beat)")
+        worse = worse_than_no_motion(r)
+        if worse:
+            lines.append(f"  WORSE THAN NO MOTION on {', '.join(worse)}: the fit found no better shape in "
+                         f"{r['evaluations']} evaluations; fit again with a larger --budget")
         if r.get("weights_final"):
             lines.append("  final weights: " + ", ".join(f"{o} {r['weights_final'][o]:.4f}" for o in organs
                                                           if o in r["weights_final"]))
@@ -169,6 +181,7 @@ def show(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, bundle: 
     from .patient import load_patient
     from .report import before_after_panels, render_error_maps, run_error_maps, write_error_map
     from .report.figures import pareto_figure, save_figure
+    from .report.viewer import write_report_index
 
     result = read_result(result_path)
     if not result["runs"]:
@@ -202,7 +215,7 @@ def show(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, bundle: 
                 write_error_map(tmp / state / f"{organ}.ply", surface, d, vmax=vmax)
                 written.append(out_dir / state / f"{organ}.ply")
             r = chosen[state]
-            render_error_maps(tmp / state / "error_maps.png", before_after_panels(before, after, organs),
+            render_error_maps(tmp / state / "error_maps.png", before_after_panels(before, after, organs, r),
                               ncols=len(organs), vmax=vmax,
                               title=f"{state}: run {r['run'] + 1} (seed {r['seed']}), {result['optimizer']['name']}")
             written.append(out_dir / state / "error_maps.png")
@@ -212,9 +225,11 @@ def show(result_path: str | os.PathLike, out_dir: str | os.PathLike, *, bundle: 
                     notes.append(f"--compare: no result given has a run of {state}")
                 save_figure(pareto_figure(r, organs, mine), tmp / state / "pareto.png")
                 written.append(out_dir / state / "pareto.png")
-    text = summary_text(result) + f"\n\nerror maps: blue 0 mm to red {vmax:.1f} mm (no motion and fitted, one scale)"
-    if any(np.isnan(d).any() for pair in maps.values() for m in pair for _, d in m.values()):
-        text += "; grey: left out, beyond the target image's border (the field-of-view rule)"
-    if notes:
-        text += "\n" + "\n".join(notes)
+        text = summary_text(result) + f"\n\nerror maps: blue 0 mm to red {vmax:.1f} mm (no motion and fitted, one scale)"
+        if any(np.isnan(d).any() for pair in maps.values() for m in pair for _, d in m.values()):
+            text += "; grey: left out, beyond the target image's border (the field-of-view rule)"
+        if notes:
+            text += "\n" + "\n".join(notes)
+        written += write_report_index(tmp, out_dir, result=result, result_path=result_path, patient=patient,
+                                      maps=maps, written=written, summary=text)
     return text, written

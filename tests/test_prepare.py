@@ -100,7 +100,7 @@ def test_oblique_direction_and_shifted_origin_give_the_world_shape(tmp_path):
 def test_toy_bundle_is_complete_and_valid(toy_bundle):
     p = respfit.load_patient(toy_bundle.path)
     assert p.states == ("inhale", "exhale") and p.reference == "inhale"
-    assert p.organs == ("liver", "diaphragm", "ribs") and p.tet_organs == ("liver", "diaphragm")
+    assert p.organs == ("diaphragm", "liver", "ribs") and p.tet_organs == ("diaphragm", "liver")
     for state in p.states:
         for organ in ("liver", "diaphragm"):
             info = p.mesh_info(state, organ)
@@ -292,10 +292,12 @@ def test_totalsegmentator_style_labels_derive_a_diaphragm(tmp_path):
     from respfit.meshing.diaphragm import derive_diaphragm
 
     lung, liver = ts == 14, ts == 5
-    sheet = derive_diaphragm(lung, liver, SMALL.spacing[::-1], thickness_mm=5.0)
+    sheet = derive_diaphragm(lung, liver, SMALL, thickness_mm=5.0).label_mask
     true_sheet = toy_patient() == 2
-    near_true = ndi.binary_dilation(true_sheet)
-    assert (sheet & near_true).sum() > 0.95 * sheet.sum()  # the sheet is where the diaphragm was
+    # the sheet is where the diaphragm was: within a voxel where lung and liver meet across
+    # it, within two where they part (the sheet lies midway, and is the full 5 mm thick)
+    assert (sheet & ndi.binary_dilation(true_sheet)).sum() > 0.9 * sheet.sum()
+    assert (sheet & ndi.binary_dilation(true_sheet, iterations=2)).sum() > 0.99 * sheet.sum()
     # and covers the diaphragm wherever the liver lies under it (within 2 voxels)
     over_liver = true_sheet & ndi.binary_dilation(liver, iterations=3)
     assert (sheet & over_liver).sum() > 0.8 * over_liver.sum()
@@ -670,7 +672,7 @@ def rib_grid() -> ImageGeometry:
 
 def rib_pieces(thin: bool, thick: bool = True) -> np.ndarray:
     """(z, y, x) uint8 ribs (3): a thick bar, and a line one voxel across lying between
-    the contouring grid's samples (too thin to contour)."""
+    the contouring grid's samples (lost on the shared, subsampled grid)."""
     labels = np.zeros((20, 40, 40), np.uint8)
     if thick:
         labels[5:15, 5:15, 5:15] = 3
@@ -679,23 +681,26 @@ def rib_pieces(thin: bool, thick: bool = True) -> np.ndarray:
     return labels
 
 
-def test_a_rib_piece_too_thin_to_contour_is_dropped_and_recorded(tmp_path):
+def test_a_rib_piece_too_thin_for_the_shared_grid_is_contoured_on_its_own(tmp_path):
     mask = rib_pieces(thin=True).astype(bool)
-    raw, thin, used = surf.marching_cubes_pieces(mask, rib_grid())
-    assert thin == [60.0] and used == {"0.8": 1}
+    raw, used = surf.marching_cubes_pieces(mask, rib_grid())
+    assert used == {"0.8": 1, "0.5 (own grid)": 1}
+    assert surf.count_components(raw) == 2
+    line = raw.vertices[raw.vertices[:, 0] > 20]
+    assert np.allclose(line[:, :2].mean(axis=0), [28.0, 28.0], atol=0.2)  # where the line is
     path = write_labels(tmp_path / "inhale.nii.gz", rib_pieces(thin=True), rib_grid())
     p = prepare([path], tmp_path / "b", organs=["ribs"], workers=1)
-    components = p.mesh_info("inhale", "ribs")["components"]
-    assert components["kept"] == 1 and components["dropped_thin"] == 1
-    assert components["dropped_thin_volume_mm3"] == [60.0]
-    assert any("1 piece(s) too thin to contour were left out" in w for w in p.warnings)
+    info = p.mesh_info("inhale", "ribs")
+    assert info["components"]["kept"] == 2 and info["components"]["dropped"] == 0
+    assert info["closed"] and info["manifold"] and info["border_faces"] == ["z_min", "z_max"]  # the line's ends
+    assert not any("left out" in w for w in p.warnings)
 
 
 def test_a_thin_rib_is_contoured_with_less_blur_rather_than_lost():
     labels = np.zeros((20, 40, 40), bool)
     labels[8, 10:30, 10:30] = True  # a plate one slice thick: erased by the default blur
-    _, thin, used = surf.marching_cubes_pieces(labels, rib_grid())
-    assert thin == [] and used == {"0.5": 1}
+    _, used = surf.marching_cubes_pieces(labels, rib_grid())
+    assert used == {"0.5": 1}
 
 
 def test_only_the_reference_states_ribs_are_required(tmp_path):
@@ -720,20 +725,20 @@ def test_every_phantom_case_prepares_at_a_quarter_scale(case, tmp_path):
     res = make_phantom(tmp_path / "ph", case=case, scale=0.25)
     states = res.truth["states"]
     p = prepare([res.paths[s] for s in states], tmp_path / "b", workers=2)
-    assert p.states == tuple(states) and p.tet_organs == ("liver", "diaphragm")
+    assert p.states == tuple(states) and p.tet_organs == ("diaphragm", "liver")
     assert p.mesh_info(p.reference, "ribs")["closed"]
 
 
 def test_the_default_worker_count_is_capped_by_memory():
-    from respfit.prepare import MEMORY_BUDGET_BYTES, WORKER_BASE_BYTES, default_workers, job_memory_bytes
+    from respfit.prepare import MEMORY_BUDGET_BYTES, WORKER_BASE_BYTES, prepare_workers, job_memory_bytes
 
     largest = 512 * 512 * 287  # phantom case E at full size
     for cores in (1, 2, 8, 32, 128):
-        n = default_workers(largest, 10, cores=cores)
+        n = prepare_workers(largest, 10, cores=cores)
         assert 1 <= n <= cores and WORKER_BASE_BYTES + n * job_memory_bytes(largest) <= MEMORY_BUDGET_BYTES
-    assert default_workers(largest, 10, cores=32) < 8
-    assert default_workers(96 * 80 * 48, 10, cores=32) == 10  # small volumes: one worker per job
-    assert default_workers(96 * 80 * 48, 2, cores=1) == 1
+    assert prepare_workers(largest, 10, cores=32) < 8
+    assert prepare_workers(96 * 80 * 48, 10, cores=32) == 10  # small volumes: one worker per job
+    assert prepare_workers(96 * 80 * 48, 2, cores=1) == 1
 
 
 def test_a_later_prepare_removes_what_a_killed_prepare_left(tmp_path):
@@ -775,14 +780,14 @@ def test_a_later_prepare_removes_what_a_killed_prepare_left(tmp_path):
 
 
 def test_a_staging_folder_whose_owner_runs_is_left_alone(tmp_path):
-    from respfit.prepare import OWNER_FILE, _owner_record, remove_stale_staging
+    from respfit.prepare.staging import OWNER_FILE, owner_record, remove_stale_staging
 
     output = tmp_path / "b"
 
     def staging(name, **change):
         folder = tmp_path / f".b.{name}.partial"
         folder.mkdir()
-        (folder / OWNER_FILE).write_text(json.dumps({**_owner_record(output), **change}))
+        (folder / OWNER_FILE).write_text(json.dumps({**owner_record(output), **change}))
         return folder
 
     live = staging("live")  # this very process

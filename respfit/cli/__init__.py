@@ -5,7 +5,10 @@ Each subcommand lives in its own module of this package, with two functions:
 library. Heavy imports happen inside ``run`` so that ``respfit --help`` is fast.
 
 A :class:`respfit.errors.RespfitError` becomes ``respfit: error: <message>`` on
-stderr and exit code 2 (a traceback only with ``--debug``); Ctrl-C exits 130.
+stderr and exit code 2 (a traceback only with ``--debug``), and so does an
+operating-system error on a path (permission, a missing folder, a full disk or quota, a
+read-only file system: :func:`respfit.errors.describe_os_error` names the path and what
+to do); Ctrl-C exits 130.
 
 Unix habits: progress and notes go to stderr (the ``respfit`` logger), results and
 summaries to stdout through :func:`respfit.cli._common.say`, which ``-q`` silences
@@ -25,12 +28,14 @@ import sys
 from .._version import __version__
 
 #: Subcommand modules, in the order ``respfit --help`` lists them.
-COMMANDS = ("demo", "phantom", "prepare", "simulate", "evaluate", "fit", "study", "show", "optimizers")
+COMMANDS = ("demo", "phantom", "prepare", "simulate", "evaluate", "fit", "study", "show", "export", "optimizers")
 
 
 def _add_common(parser: argparse.ArgumentParser, *, default) -> None:
-    """--debug and --quiet, accepted before or after the subcommand."""
+    """--debug, --verbose and --quiet, accepted before or after the subcommand."""
     parser.add_argument("--debug", action="store_true", default=default, help="show full tracebacks and debug logging")
+    parser.add_argument("-v", "--verbose", action="store_true", default=default,
+                        help="more detail: the optimiser's statistics in progress lines, wide tables")
     parser.add_argument("-q", "--quiet", action="store_true", default=default,
                         help="only warnings and errors: no progress, no summaries")
 
@@ -63,8 +68,8 @@ class _StderrHandler(logging.StreamHandler):
         pass
 
 
-def _configure_logging(*, debug: bool, quiet: bool) -> None:
-    level = logging.DEBUG if debug else logging.WARNING if quiet else logging.INFO
+def _configure_logging(*, debug: bool, quiet: bool, verbose: bool = False) -> None:
+    level = logging.DEBUG if debug or verbose else logging.WARNING if quiet else logging.INFO
     handler = _StderrHandler()
     handler.setFormatter(logging.Formatter("%(message)s"))
     root = logging.getLogger("respfit")
@@ -119,14 +124,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    from ..errors import RespfitError
+    from ..errors import RespfitError, describe_os_error
 
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help(sys.stderr)
         return 2
-    _configure_logging(debug=args.debug, quiet=args.quiet)
+    _configure_logging(debug=args.debug, quiet=args.quiet, verbose=args.verbose)
     from . import _common
 
     _common.QUIET = bool(args.quiet)
@@ -136,6 +141,11 @@ def _main(argv: list[str] | None) -> int:
         if args.debug:
             raise
         print(f"respfit {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if args.debug or isinstance(exc, BrokenPipeError):  # a closed stdout: main() ends quietly
+            raise
+        print(f"respfit {args.command}: error: {describe_os_error(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
         how = f"; {exc}" if str(exc) else ""

@@ -18,8 +18,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
+from .._validation import number
 from . import chainmail as cm
-from .parameters import INDEX
+from .parameters import INDEX, N_PARAMETERS, limit_names
 
 __all__ = ["DEFAULT_TOLERANCE_MM", "link_residuals", "link_violations", "rms_mm"]
 
@@ -36,7 +37,7 @@ def link_residuals(model, params, simulation=None) -> dict[str, np.ndarray]:
     """
     p = model.space.validate(params, within_ranges=False)
     if p.ndim != 1:
-        raise InputError(f"link_residuals: expected one (15,) parameter vector, got shape {p.shape}")
+        raise InputError(f"link_residuals: expected one ({N_PARAMETERS},) parameter vector, got shape {p.shape}")
     sim = model.run(p) if simulation is None else simulation
     out = {}
     for organ, graph in model.graphs.items():
@@ -44,10 +45,9 @@ def link_residuals(model, params, simulation=None) -> dict[str, np.ndarray]:
         if x.shape != graph.rest.shape:
             raise InputError(f"link_residuals: {organ} simulation has nodes of shape {x.shape}, the model "
                              f"{graph.rest.shape}; give the simulation of this model")
-        lo, hi, rad = cm.link_limits(graph, p[INDEX[f"{organ}_compression"]], p[INDEX[f"{organ}_stretch"]],
-                                     p[INDEX[f"{organ}_shear"]])
+        lo, hi, rad = cm.link_limits(graph, *(p[INDEX[name]] for name in limit_names(organ)))
         d = x[graph.links[:, 1]] - x[graph.links[:, 0]]
-        _, v2 = cm._correction_np(d, graph.directions, lo, hi, rad)
+        _, v2 = cm.link_corrections(d, graph.directions, lo, hi, rad)
         out[organ] = np.sqrt(v2)
     return out
 
@@ -57,10 +57,9 @@ def link_violations(model, params, simulation=None, *, tolerance_mm: float = DEF
     violated by more than ``tolerance_mm``), ``max_mm`` (largest violation) and
     ``rms_mm`` (RMS of the violations over all links, 0 for a feasible simulation).
 
-    Returns ``{"liver": {...}, "diaphragm": {...}, "all": {...}}`` of numbers.
+    Returns ``{organ: {...} for each deformed organ, "all": {...}}`` of numbers.
     """
-    if isinstance(tolerance_mm, bool) or not isinstance(tolerance_mm, (int, float)) or not tolerance_mm >= 0:
-        raise InputError(f"link_violations: tolerance_mm must be a number >= 0 (mm), got {tolerance_mm!r}")
+    number("link_violations: tolerance_mm", tolerance_mm, low=0.0, meaning="mm")
     res = link_residuals(model, params, simulation)
     out = {o: _summary(r, tolerance_mm) for o, r in res.items()}
     out["all"] = _summary(np.concatenate(list(res.values())), tolerance_mm)

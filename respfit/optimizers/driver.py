@@ -40,6 +40,7 @@ from typing import Any, Callable, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
+from .._validation import is_whole_number, whole_number
 from ..errors import InputError, RespfitError
 from .base import Optimizer, as_bounds, normalise_info
 
@@ -259,6 +260,10 @@ class RunState:
     stagnation: Stagnation | None = None
     history: list = field(default_factory=list)
     stop_reason: str | None = None
+    #: seconds the run has taken so far, in total and in the objective, over every
+    #: session (a resumed run counts the time before its interruption too)
+    elapsed_s: float = 0.0
+    objective_s: float = 0.0
 
     @property
     def evaluations(self) -> int:
@@ -330,9 +335,7 @@ def load_checkpoint(path: str | os.PathLike) -> RunState:
 
 
 def _budget(budget) -> int:
-    if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
-        raise InputError(f"budget: got {budget!r}; expected a positive integer number of evaluations")
-    return int(budget)
+    return whole_number("budget", budget, meaning="evaluations")
 
 
 def run(optimizer: Optimizer, objective, *, budget: int, seed=None, stagnation: Stagnation | int | None = None,
@@ -360,10 +363,10 @@ def run(optimizer: Optimizer, objective, *, budget: int, seed=None, stagnation: 
         raise InputError(f"run: objective {objective!r} needs .bounds (d, 2) and .evaluate(X) -> (n, k); "
                          "wrap a function with FunctionObjective")
     if not (seed is None or isinstance(seed, np.random.Generator)
-            or (isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0)):
+            or (is_whole_number(seed) and seed >= 0)):
         raise InputError(f"seed: got {seed!r}; expected a whole number >= 0, None, or a numpy Generator")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    if isinstance(stagnation, (int, np.integer)) and not isinstance(stagnation, bool):
+    if is_whole_number(stagnation):
         stagnation = Stagnation(int(stagnation))
     elif stagnation is not None and not isinstance(stagnation, Stagnation):
         raise InputError(f"stagnation: got {stagnation!r}; expected a number of generations or a Stagnation rule")
@@ -372,9 +375,8 @@ def run(optimizer: Optimizer, objective, *, budget: int, seed=None, stagnation: 
             target = float(target)
         except (TypeError, ValueError):
             raise InputError(f"target: got {target!r}; expected a fitness value (a number) or None") from None
-    if max_generations is not None and (isinstance(max_generations, bool) or not isinstance(max_generations, (int, np.integer))
-                                        or max_generations < 1):
-        raise InputError(f"max_generations: got {max_generations!r}; expected a whole number >= 1 or None")
+    if max_generations is not None:
+        max_generations = whole_number("max_generations", max_generations, meaning="or None")
     callbacks = tuple(callbacks)
     for cb in callbacks:
         if not callable(cb):
@@ -431,6 +433,7 @@ def _drive(state: RunState, objective, callbacks: Iterable[Callable]) -> Optimiz
     callbacks = tuple(callbacks)
     t_start = time.perf_counter()
     t_obj = 0.0
+    before_s, before_obj_s = state.elapsed_s, state.objective_s  # earlier sessions of a resumed run
     try:
         while state.stop_reason is None:
             reason = _stop_reason(state)
@@ -460,6 +463,8 @@ def _drive(state: RunState, objective, callbacks: Iterable[Callable]) -> Optimiz
             state.history.append(record)
             if state.stagnation is not None:
                 state.stagnation.update(record, opt.scalarization)
+            state.elapsed_s = before_s + (time.perf_counter() - t_start)
+            state.objective_s = before_obj_s + t_obj
             stop = False
             for callback in callbacks:
                 stop = bool(callback(state, record)) or stop
@@ -485,4 +490,4 @@ def _drive(state: RunState, objective, callbacks: Iterable[Callable]) -> Optimiz
         evaluations=opt.evaluations, generations=len(state.history), budget=state.budget,
         stop_reason=state.stop_reason, seed=state.seed, objective=state.objective,
         history=tuple(state.history), front=front, compromise_rule=compromise,
-        timing={"objective": t_obj, "total": time.perf_counter() - t_start})
+        timing={"objective": before_obj_s + t_obj, "total": before_s + (time.perf_counter() - t_start)})

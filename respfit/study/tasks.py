@@ -18,7 +18,8 @@ from pathlib import Path
 
 from ..errors import InputError, RespfitError
 
-__all__ = ["EndWithParent", "bundle_dir", "bundle_ready", "finished_run", "prepare_patient", "run_fit"]
+__all__ = ["EndWithParent", "bundle_dir", "bundle_ready", "finished_run", "prepare_patient", "run_fit",
+           "warm_kernels"]
 
 log = logging.getLogger("respfit.study")
 
@@ -136,12 +137,25 @@ def _quiet(line: str) -> None:
     log.debug(line)
 
 
-def run_fit(task, reference_run: dict | None) -> dict:
+def warm_kernels(bundle, state: str, options) -> float:
+    """Compile (or load from the cache) every kernel a fit of this problem uses, in
+    this worker (:func:`respfit.warmup.warm_up`): the study's first task, which every
+    run waits for, so that one worker compiles into the kernel cache and the others
+    load from it instead of each compiling the same. Returns seconds."""
+    from ..warmup import warm_up
+
+    return warm_up(bundle, state, options=options, workers=1, report=log.info)
+
+
+def run_fit(task, reference_run: dict | None, kernels_ready=None) -> dict:
     """Run one seeded fit in this worker (one process: ``workers=1``) and write its
     result file; return its RUN record (what a dependent fairness run reads).
 
-    ``reference_run``: the RUN record of the reference run, for fairness runs."""
-    from ..fit import checkpoint_dir, fit
+    ``reference_run``: the RUN record of the reference run, for fairness runs.
+    ``kernels_ready``: the result of :func:`warm_kernels` (a dependency, unused)."""
+    from dataclasses import replace
+
+    from ..fit import FitPlan, checkpoint_dir, fit
     from .graph import run_terms
 
     done = finished_run(task)
@@ -151,17 +165,21 @@ def run_fit(task, reference_run: dict | None) -> dict:
     task.checkpoints.mkdir(parents=True, exist_ok=True)
     scratch = task.checkpoints / "fit.json"
     if not scratch.is_file():
-        kwargs = {"optimizer": task.optimizer.name, "states": [task.state], "runs": 1, "seed": task.seed,
-                  "budget": budget, "settings": dict(task.optimizer.settings), "weights": weights, "workers": 1,
-                  "output": scratch, "model_settings": dict(task.model) or None, "progress": _quiet}
+        from ..optimizers import get_optimizer
+
+        problem = task.problem if weights is None else replace(task.problem, weights=weights)
+        kwargs = {"output": scratch, "problem": problem,
+                  "optimizer": get_optimizer(task.optimizer.name, **task.optimizer.settings),
+                  "plan": FitPlan(states=(task.state,), runs=1, seed=task.seed, budget=budget),
+                  "workers": 1, "progress": _quiet}
         resume = (checkpoint_dir(scratch) / "header.json").is_file()
         try:
-            fit(task.bundle, resume=resume, force=not resume, **kwargs)
+            fit(task.bundle, if_exists="resume" if resume else "replace", **kwargs)
         except InputError:
             if not resume:
                 raise
             log.warning("%s: its checkpoints do not match; starting it afresh", task.run_id)
-            fit(task.bundle, force=True, **kwargs)
+            fit(task.bundle, if_exists="replace", **kwargs)
     task.output.parent.mkdir(parents=True, exist_ok=True)
     os.replace(scratch, task.output)  # same filesystem: atomic
     shutil.rmtree(task.checkpoints, ignore_errors=True)
