@@ -130,7 +130,7 @@ def test_penalty_boundary_handling_evaluates_repaired_points_only():
     assert np.array_equal(res.x, np.ones(3)) and res.fitness == pytest.approx(3 * 0.2**2, rel=1e-12)
 
 
-def test_respfit_fit_names_it_and_resumes_it(toy_bundle, tmp_path):
+def test_respfit_fit_names_it_and_resumes_it(toy_bundle, tmp_path, caplog):
     """`respfit fit --optimizer cma` on the toy bundle: chosen through the registry, given
     the plain weighted sum (it declares no adaptive fitness), its float info() recorded;
     an interrupted fit resumes to the same result."""
@@ -157,13 +157,15 @@ def test_respfit_fit_names_it_and_resumes_it(toy_bundle, tmp_path):
     cut = tmp_path / "cut.json"
     defaults = fit_module._Progress.__init__.__defaults__
     fit_module._Progress.__init__.__defaults__ = (0.0, None)  # a progress line every generation
+    caplog.set_level("DEBUG", logger="respfit.fit")
     try:
         with pytest.raises(KeyboardInterrupt):
             fit(toy_bundle.path, output=cut, optimizer=get_optimizer("cma", population_size=6),
                 plan=FitPlan(budget=60, seed=2), workers=1, progress=stop_after_three)
     finally:
         fit_module._Progress.__init__.__defaults__ = defaults
-    assert "sigma" in seen[-1]  # the float info() is in the progress line
+    # the float info() is in the detailed progress line (respfit -v), with each run's facts
+    assert any("sigma" in m and "run_start" in m for m in caplog.messages)
     resumed = fit(toy_bundle.path, output=cut, optimizer=get_optimizer("cma", population_size=6),
                   plan=FitPlan(budget=60, seed=2), if_exists="resume", workers=1)
     assert resumed["runs"][0]["best_vector"] == run["best_vector"]
