@@ -384,9 +384,13 @@ def query_points(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, w
 
 @kernel(error_model="numpy")
 def surface_moments(vertices, faces, face, bary, share_start, share_face, share_weight, with_vertices, used,
-                    tri, tmin, tmax, lo, h, dims, node, stream, stream_f):
+                    order, tri, tmin, tmax, lo, h, dims, node, stream, stream_f):
     """Area integrals over a moving surface (see metrics.Quadrature for the sample
     arrays). vertices : (n, 3) mm of the measured surface; faces : (m, 3).
+    order : (U,) int64, a permutation of the U samples: the order in which they are
+    queried (spatially coherent, so that consecutive queries read nearby candidate
+    lists); the sums run in sample order whatever it is, so the result does not
+    depend on it.
     Returns (area mm^2, integral of d^2 mm^4, integral of d mm^3, max d over samples
     (and over the vertices ``used`` by faces if ``with_vertices``) mm).
     """
@@ -409,15 +413,19 @@ def surface_moments(vertices, faces, face, bary, share_start, share_face, share_
         area += a
     n = face.shape[0]
     points = np.empty((n, 3))
-    for u in range(n):
+    for r in range(n):
+        u = order[r]
         f = face[u]
         i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
         l0, l1, l2 = bary[u, 0], bary[u, 1], bary[u, 2]
         for c in range(3):
-            points[u, c] = l0 * vertices[i, c] + l1 * vertices[j, c] + l2 * vertices[k, c]
-    d2 = np.empty(n)
+            points[r, c] = l0 * vertices[i, c] + l1 * vertices[j, c] + l2 * vertices[k, c]
+    d2q = np.empty(n)
     tids = np.empty(n, np.int64)
-    _nearest(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, d2, tids)
+    _nearest(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, d2q, tids)
+    d2 = np.empty(n)
+    for r in range(n):
+        d2[order[r]] = d2q[r]
     s2 = 0.0
     s1 = 0.0
     dmax2 = 0.0
