@@ -191,10 +191,11 @@ QUERY_CELL_MM = 4.0
 def query_order(points, cell_mm: float = QUERY_CELL_MM) -> np.ndarray:
     """A spatially coherent order (Z-order of ``cell_mm`` cells, ties in index order)
     of points ``(U, 3)`` world mm, as a ``(U,)`` int64 permutation. Queries made in this
-    order read nearby candidate lists one after another (measured about 15% less time
-    per E_RMS inside a fit, where the model's work evicts the lists between evaluations
-    than in the samples' face order); a surface that moves smoothly keeps it coherent,
-    so it is computed once per metric."""
+    order read nearby candidate lists one after another: phantom case A, 5,994 samples
+    per organ, a model run between queries as in a fit, the distance pass takes 0.81 to
+    0.92 of its time in the samples' face order (not measurable in a whole evaluation
+    on a loaded machine). A surface that moves smoothly keeps the order coherent, so it
+    is computed once per metric."""
     p = np.asarray(points, dtype=np.float64)
     q = np.floor((p - p.min(axis=0)) / cell_mm).astype(np.int64)
     code = np.zeros(len(p), dtype=np.int64)
