@@ -384,13 +384,9 @@ def query_points(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, w
 
 @kernel(error_model="numpy")
 def surface_moments(vertices, faces, face, bary, share_start, share_face, share_weight, with_vertices, used,
-                    order, tri, tmin, tmax, lo, h, dims, node, stream, stream_f):
+                    tri, tmin, tmax, lo, h, dims, node, stream, stream_f):
     """Area integrals over a moving surface (see metrics.Quadrature for the sample
     arrays). vertices : (n, 3) mm of the measured surface; faces : (m, 3).
-    order : (U,) int64, a permutation of the U samples: the order in which they are
-    queried (spatially coherent, so that consecutive queries read nearby candidate
-    lists); the sums run in sample order whatever it is, so the result does not
-    depend on it.
     Returns (area mm^2, integral of d^2 mm^4, integral of d mm^3, max d over samples
     (and over the vertices ``used`` by faces if ``with_vertices``) mm).
     """
@@ -413,19 +409,15 @@ def surface_moments(vertices, faces, face, bary, share_start, share_face, share_
         area += a
     n = face.shape[0]
     points = np.empty((n, 3))
-    for r in range(n):
-        u = order[r]
+    for u in range(n):
         f = face[u]
         i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
         l0, l1, l2 = bary[u, 0], bary[u, 1], bary[u, 2]
         for c in range(3):
-            points[r, c] = l0 * vertices[i, c] + l1 * vertices[j, c] + l2 * vertices[k, c]
-    d2q = np.empty(n)
-    tids = np.empty(n, np.int64)
-    _nearest(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, d2q, tids)
+            points[u, c] = l0 * vertices[i, c] + l1 * vertices[j, c] + l2 * vertices[k, c]
     d2 = np.empty(n)
-    for r in range(n):
-        d2[order[r]] = d2q[r]
+    tids = np.empty(n, np.int64)
+    _nearest(points, tri, tmin, tmax, lo, h, dims, node, stream, stream_f, d2, tids)
     s2 = 0.0
     s1 = 0.0
     dmax2 = 0.0

@@ -116,9 +116,6 @@ class SurfaceMetric:
         self.quadrature = Quadrature(faces, rule=rule, subdivisions=subdivisions)
         self.distance = _as_distance(target, distance_options)
         self.field_of_view = field_of_view
-        #: (U,) int64: the order in which the fast path queries the samples, set from
-        #: the first vertices measured (:func:`query_order`); the result does not depend on it
-        self._query_order = None
 
     def _moments(self, vertices, with_vertices: bool):
         """(area kept mm^2, integral of d^2, integral of d, max d, excluded fraction)."""
@@ -126,11 +123,8 @@ class SurfaceMetric:
         v = check_vertices(vertices, q.faces)
         if self.field_of_view is not None:
             return self._clipped_moments(v, with_vertices)
-        if self._query_order is None:
-            self._query_order = query_order(q.sample(v)[0])
         area, s2, s1, dmax = kernels.surface_moments(v, q.faces, q.face, q.bary, q.share_start, q.share_face,
-                                                     q.share_weight, with_vertices, q.used_vertices, self._query_order,
-                                                     *self.distance._args())
+                                                q.share_weight, with_vertices, q.used_vertices, *self.distance._args())
         if not area > 0.0:
             raise InputError("vertices: the surface has zero area; E_RMS is undefined")
         return area, s2, s1, dmax, 0.0
@@ -182,27 +176,6 @@ class SurfaceMetric:
         distances (U,) mm: the terms of the E_RMS sum, for inspection and checks."""
         points, weights = self.quadrature.sample(vertices)
         return points, weights, self.distance.distance(points)
-
-
-#: Edge (mm) of the cells of :func:`query_order`: about a leaf's reach near the target.
-QUERY_CELL_MM = 4.0
-
-
-def query_order(points, cell_mm: float = QUERY_CELL_MM) -> np.ndarray:
-    """A spatially coherent order (Z-order of ``cell_mm`` cells, ties in index order)
-    of points ``(U, 3)`` world mm, as a ``(U,)`` int64 permutation. Queries made in this
-    order read nearby candidate lists one after another: phantom case A, 5,994 samples
-    per organ, a model run between queries as in a fit, the distance pass takes 0.81 to
-    0.92 of its time in the samples' face order (not measurable in a whole evaluation
-    on a loaded machine). A surface that moves smoothly keeps the order coherent, so it
-    is computed once per metric."""
-    p = np.asarray(points, dtype=np.float64)
-    q = np.floor((p - p.min(axis=0)) / cell_mm).astype(np.int64)
-    code = np.zeros(len(p), dtype=np.int64)
-    for bit in range(20):  # 20 bits per axis: 4 km at 4 mm cells
-        for axis in range(3):
-            code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
-    return np.argsort(code, kind="stable").astype(np.int64)
 
 
 _DISTANCE_OPTIONS = ("cell_size", "margin", "leaf_size", "far_field")
