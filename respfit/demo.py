@@ -2,7 +2,7 @@
 run on a machine compiles the model's kernels first, about 25 s more; benchmarks/demo.py).
 
 A scaled-down phantom breath-hold pair (case A's anatomy on a coarser grid) is
-written, prepared into a bundle, fitted with adaptive-ea on a small budget, and
+written, prepared into a bundle, fitted with the default fit (staged CMA-ES) on a small budget, and
 shown (summary, convergence plot, error maps). Everything lands in one folder:
 
     <DIR>/phantom/    label volumes and truth.json      (respfit phantom)
@@ -29,7 +29,7 @@ log = logging.getLogger("respfit.demo")
 
 #: The demo's choices: about 15 s on two cores (compiled kernels cached), and a fit that
 #: visibly improves both organs (E_RMS: diaphragm 7.1 -> 2.1 mm, liver 9.0 -> 1.9 mm).
-DEMO = {"case": "A", "scale": 0.5, "budget": 1500, "population_size": 60, "seed": 0}
+DEMO = {"case": "A", "scale": 0.5, "budget": 1500, "seed": 0}
 #: The file that marks a folder as made by the demo: a later demo replaces only such a folder.
 MARKER = ".respfit-demo"
 
@@ -54,7 +54,7 @@ def demo(out_dir: str | os.PathLike = "respfit-demo", *, force: bool = False, wo
 
 def _run(out: Path, *, workers, budget) -> tuple[str, list[Path]]:
     from .fit import FitPlan, fit
-    from .optimizers import get_optimizer
+    from .optimizers import DEFAULT_OPTIMIZER
     from .phantom import make_phantom
     from .prepare import prepare
     from .show import show
@@ -68,11 +68,10 @@ def _run(out: Path, *, workers, budget) -> tuple[str, list[Path]]:
         log.info("2/4 prepare -> %s", out / "bundle")
         prepare([out / "phantom" / "inhale.nii.gz", out / "phantom" / "exhale.nii.gz"], out / "bundle",
                 workers=workers)
-        log.info("3/4 fit: adaptive-ea, %d evaluations, population %d", budget, DEMO["population_size"])
+        log.info("3/4 fit: %s (the default fit), at most %d evaluations", DEFAULT_OPTIMIZER, budget)
         warm_up(out / "bundle", "exhale", workers=workers)  # says so when this is the first run
         fit(out / "bundle", output=out / "fit.json",
-            optimizer=get_optimizer("adaptive-ea", population_size=DEMO["population_size"]),
-            plan=FitPlan(budget=budget, seed=DEMO["seed"]), workers=workers)
+            optimizer=DEFAULT_OPTIMIZER, plan=FitPlan(budget=budget, seed=DEMO["seed"]), workers=workers)
         log.info("4/4 show -> %s", out / "report")
         text, written = show(out / "fit.json", out / "report")
     except BaseException:

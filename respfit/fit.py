@@ -37,6 +37,7 @@ from ._version import __version__
 from ._lock import OutputLock
 from .checkpoints import CheckpointStore, checkpoint_dir, read_header
 from .errors import InputError
+from .optimizers.registry import DEFAULT_OPTIMIZER
 from .results import RESULT_FORMAT, progress_details, progress_text, run_record, summary
 
 if TYPE_CHECKING:
@@ -222,13 +223,14 @@ def _states(patient, states) -> list[str]:
 
 
 def fit(bundle: str | os.PathLike, *, output: str | os.PathLike, problem: ProblemOptions | None = None,
-        optimizer="adaptive-ea", plan: FitPlan | None = None, if_exists: str = "fail", workers=None,
+        optimizer=DEFAULT_OPTIMIZER, plan: FitPlan | None = None, if_exists: str = "fail", workers=None,
         progress: Callable[[str], None] | None = None) -> dict:
     """Fit the target states of a bundle; write and return the result (the dict
     written to ``output``, JSON, docs/result-format.md).
 
     problem : the :class:`respfit.problem.ProblemOptions` (default: the source's problem).
-    optimizer : a registered name, or an optimiser instance carrying its settings
+    optimizer : a registered name (default :data:`respfit.optimizers.DEFAULT_OPTIMIZER`,
+      the staged CMA-ES fit), or an optimiser instance carrying its settings
       (``respfit.optimizers.get_optimizer("adaptive-ea", population_size=100)``).
     plan : the :class:`FitPlan` (states, runs, seed, budget, fairness reference).
     if_exists : ``"fail"`` (default) refuses an existing result or an interrupted fit's

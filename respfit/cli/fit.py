@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from .._workers import usable_cores
+from ..optimizers.registry import DEFAULT_OPTIMIZER
 from ._common import (add_bundle_argument, add_problem_arguments, given_problem_options, open_bundle, parse_settings,
                       problem_options, say)
 
@@ -24,7 +25,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     add_bundle_argument(p)
     p.add_argument("--optimizer", default=None, metavar="NAME",
-                   help="registered optimiser (default adaptive-ea)")
+                   help=f"registered optimiser (default {DEFAULT_OPTIMIZER}; adaptive-ea is the source's method)")
     p.add_argument("--state", default=None, metavar="NAME|all",
                    help="target state, or 'all' (default: every non-reference state)")
     p.add_argument("--budget", type=int, default=None, metavar="N",
@@ -58,7 +59,7 @@ def _given_options(args) -> dict:
 
 def run(args) -> int:
 
-    output = Path(args.output) if args.output is not None else Path(f"fit-{args.optimizer or 'adaptive-ea'}.json")
+    output = Path(args.output) if args.output is not None else Path(f"fit-{args.optimizer or DEFAULT_OPTIMIZER}.json")
     workers = args.workers if args.workers is not None else usable_cores()
     try:
         if args.resume and args.bundle is None and not args.settings and args.state is None:
@@ -127,7 +128,7 @@ def _fit(args, output: Path, workers: int) -> dict:
 
     problem = problem_options(args)
     patient = open_bundle(args)
-    optimizer = args.optimizer or "adaptive-ea"
+    optimizer = args.optimizer or DEFAULT_OPTIMIZER
     settings = parse_settings(optimizer, args.settings)
     states = None if args.state in (None, "all") else (patient.check_target_state(args.state),)
     _check_csv(args, output, [patient.path] + ([args.weights_from] if args.weights_from else []))

@@ -35,7 +35,7 @@ from .driver import (
     run,
 )
 from .fitness import DEFAULT_ALPHA, AdaptiveWeightedSum, WeightedSum, plain_fitness
-from .registry import GROUP, OptimizerInfo, available_optimizers, get_optimizer, get_optimizer_class
+from .registry import DEFAULT_OPTIMIZER, GROUP, OptimizerInfo, available_optimizers, get_optimizer, get_optimizer_class
 
 __all__ = [
     "optimize",
@@ -48,6 +48,7 @@ __all__ = [
     "normalise_info",
     "as_bounds",
     "get_optimizer",
+    "DEFAULT_OPTIMIZER",
     "get_optimizer_class",
     "available_optimizers",
     "OptimizerInfo",

@@ -58,6 +58,12 @@ def default_fitness_text(cls: type[Optimizer]) -> dict[str, str]:
 
 GROUP = "respfit.optimizers"
 
+#: The optimiser of a fit that names none (``respfit fit``, :func:`respfit.fit.fit`,
+#: the demo): the one that recovers a known motion most often at the smallest budget
+#: (docs/method.md section 8, "Recovery of a known motion"). ``adaptive-ea`` stays the
+#: source's method, by name.
+DEFAULT_OPTIMIZER = "staged-cma"
+
 # Used only when respfit itself is not installed (run from a source tree), so that
 # the built-ins stay reachable; an installed respfit provides them by entry point.
 _BUILTINS = {
