@@ -189,3 +189,106 @@ def test_respfit_fit_records_the_stages_and_reports_the_hard_model(toy_bundle, t
     e = hard.errors(np.array(run_["best_vector"]))
     assert [run_["best"][o]["rms_mm"] for o in hard.objective_names] == pytest.approx(e.tolist(), abs=1e-12)
     assert run_["best_fitness"] == pytest.approx(float(hard.scalarization(e[None, :])[0]), abs=1e-12)
+
+
+# -- block fits -------------------------------------------------------------------------
+
+
+def coupled_errors(X):
+    """Two errors like the diaphragm's and the liver's: the first depends on coordinates
+    0 and 1 only, the second on all four (its optimum moves with the first block's)."""
+    a = np.sqrt(((X[:, :2] - [0.3, -0.4]) ** 2).sum(axis=1)) + 0.05
+    b = np.sqrt(((X[:, 2:] - X[:, :2] * 0.5 - 0.2) ** 2).sum(axis=1)) + 0.1 * a
+    return np.stack([a, b], axis=1)
+
+
+def test_blocks_are_read_from_the_setting_and_bad_ones_are_errors():
+    from respfit.model.parameters import INDEX, NAMES
+    from respfit.optimizers.staged import parse_blocks
+
+    dia, liv = parse_blocks("respiration", 15, 2)
+    assert (dia.name, dia.column, liv.name, liv.column) == ("diaphragm", 0, "liver", 1)
+    assert sorted(NAMES[i] for i in liv.index) == sorted(["liver_compression", "liver_stretch", "liver_shear",
+                                                          "d_diaph"])
+    assert INDEX["d_ribs"] in dia.index and len(dia.index) == 11
+    assert parse_blocks("none", 4, 1) == []
+    a, b, rest = parse_blocks("2-3:1; 0,5", 7, 2)
+    assert (a.index.tolist(), a.column, b.index.tolist(), b.column) == ([2, 3], 1, [0, 5], None)
+    assert (rest.name, rest.index.tolist(), rest.column) == ("rest", [1, 4, 6], None)
+    with pytest.raises(SettingsError, match="15 respiration parameters"):
+        parse_blocks("respiration", 4, 2)
+    with pytest.raises(SettingsError, match="coordinate 7 .* outside 0..3"):
+        parse_blocks("0-1;7", 4, 1)
+    with pytest.raises(SettingsError, match="column 2 .* outside 0..1"):
+        parse_blocks("0-1:2", 4, 2)
+    with pytest.raises(SettingsError, match="repeated: \\[1\\]"):
+        parse_blocks("0-1;1-2", 4, 1)
+    with pytest.raises(SettingsError, match="rest has the one coordinate \\[3\\]"):
+        parse_blocks("0-2", 4, 1)
+    with pytest.raises(SettingsError, match="not a list of coordinates"):
+        get_optimizer("staged-cma", blocks="0-x").validated_settings()
+    with pytest.raises(SettingsError, match="cannot be combined"):
+        get_optimizer("staged-cma", blocks="respiration", parametrization="normal-angles").setup(
+            [(0.0, 1.0)] * 15, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
+
+
+def test_each_block_moves_only_its_coordinates_on_its_column_and_the_info_names_it():
+    seen = []
+
+    def errors(X):
+        seen.append(np.array(X))
+        return coupled_errors(X)
+
+    obj = FunctionObjective(errors, [(-1, 1)] * 4, n_objectives=2, scalarization=WeightedSum([0.5, 0.5]),
+                            vectorized=True)
+    res = run(get_optimizer("staged-cma", blocks="0-1:0;2-3:1", ramps="none", restarts=0), obj, budget=3000, seed=0)
+    blocks = [r.info["block"] for r in res.history]
+    first_b = blocks.index("block 2")
+    assert set(blocks[:first_b]) == {"block 1"} and set(blocks[first_b:]) == {"block 2"}
+    first = np.vstack(seen[:first_b])
+    assert np.ptp(first[:, 2:], axis=0).max() == 0.0 and np.ptp(first[:, :2], axis=0).min() > 0.0
+    second = np.vstack(seen[first_b + 1:])  # the first batch of a stage scores the last stage's best again
+    assert np.ptp(second[:, :2], axis=0).max() == 0.0 and np.ptp(second[:, 2:], axis=0).min() > 0.0
+    # block 1 searched the first column alone: it reached that column's optimum
+    assert np.allclose(res.x[:2], [0.3, -0.4], atol=1e-3)
+    assert np.allclose(res.x[2:], res.x[:2] * 0.5 + 0.2, atol=1e-3)
+    assert res.stop_reason.startswith("converged: the plan ended")
+
+
+def test_a_restart_whose_first_block_is_no_better_skips_the_later_blocks():
+    obj = FunctionObjective(coupled_errors, [(-1, 1)] * 4, n_objectives=2, scalarization=WeightedSum([0.5, 0.5]),
+                            vectorized=True)
+    res = run(get_optimizer("staged-cma", blocks="0-1:0;2-3:1", ramps="none", restarts=1), obj, budget=6000, seed=1)
+    later = [r for r in res.history if r.info["restart"] == 1]
+    assert later and {r.info["block"] for r in later} == {"block 1"}
+    assert "no better than an earlier plan's block 1 block: restart" in later[-1].info["stage_end"]
+    assert res.fitness == min(r.best_fitness for r in res.history)
+
+
+def test_a_block_fit_with_smooth_stages_and_a_polish_is_reproducible_and_resumes():
+    def make():
+        return get_optimizer("staged-cma", blocks="0-1:0", ramps="4", polish_sigma=0.02, stall_generations=4,
+                             restarts=1)
+
+    full = run(make(), ModelObjective(), budget=3000, seed=7)
+    again = run(make(), ModelObjective(), budget=3000, seed=7)
+    assert np.array_equal(full.x, again.x) and full.history == again.history
+    kinds = [(r.info["stage_kind"], r.info["block"]) for r in full.history]
+    order = list(dict.fromkeys(kinds))
+    assert order[:5] == [("smooth", "block 1"), ("own", "block 1"), ("smooth", "rest"), ("own", "rest"),
+                         ("polish", None)]
+    saved = {}
+
+    def keep(state, record):
+        if record.generation == 30:
+            saved["state"] = pickle.dumps(state)
+            return True
+
+    run(make(), ModelObjective(), budget=3000, seed=7, callbacks=[keep])
+    resumed = resume(pickle.loads(saved["state"]), ModelObjective())
+    assert np.array_equal(resumed.x, full.x) and resumed.history == full.history
+
+
+@parametrize_with_checks([("staged-cma", {"blocks": "0-1:0", "ramps": "none", "polish_sigma": 0.05})])
+def test_conformance_of_a_block_fit(optimizer, check):
+    check(optimizer)

@@ -46,6 +46,24 @@ instead of its three components (whose common scale does not change the model):
 ``n = (cos theta, sin theta cos phi, sin theta sin phi)``, theta in [0, pi] from the
 x axis, phi in [-pi, pi], so the near-vertical normals of a diaphragm's dome lie far
 from the chart's poles. It needs the 15 respiration parameters.
+
+``blocks`` fits the parameters block by block (a block coordinate descent): each block
+of coordinates is searched on its own, the others held at the best point so far, and
+on one objective column (or the fitness). ``blocks = "respiration"`` is the split of
+the respiration model: the diaphragm's E_RMS depends only on its own 11 parameters
+(its material limits, the tendon plane, ``d_ribs`` and the force), not on the liver's
+limits or ``d_diaph``; so the diaphragm block searches those 11 on the diaphragm's
+E_RMS alone, then the liver block the other 4 on the liver's E_RMS with the diaphragm
+fixed. Each block runs the stages above (smooth ramps, then the own model) on its
+coordinates; a plan is the blocks in order, then the optional polish on all
+coordinates and the fitness. A restart (IPOP) begins the plan again from a new random
+point in the first block (the other blocks' coordinates kept from the best point so
+far); when its first block ends no better (by ``stall_tol``) than an earlier plan's,
+the later blocks are skipped and the next restart begins. An explicit split is
+``"0-2,14:1;3-13:0"``: blocks separated by ``;``, each a list of 0-based coordinates and
+ranges, ``:k`` the objective column it is searched on (no ``:k``: the fitness); the
+blocks run in the order given, a coordinate in one block at most; the coordinates no
+block names form a last block, ``"rest"``, searched on the fitness.
 """
 
 from __future__ import annotations
@@ -58,7 +76,7 @@ from ..errors import SettingsError
 from .base import Optimizer, Setting
 from .cmaes import CMARun, default_population
 
-__all__ = ["StagedCMA", "parse_ramps", "stage_summary", "NormalAngles"]
+__all__ = ["StagedCMA", "parse_ramps", "parse_blocks", "stage_summary", "NormalAngles", "Block"]
 
 KINDS = ("smooth", "own", "polish")
 
@@ -80,6 +98,91 @@ def parse_ramps(text: str) -> tuple[float, ...]:
             raise SettingsError(f"ramps: {v!r} in {text!r}: a ramp width must be a number > 0 (mm)")
         out.append(v)
     return tuple(out)
+
+
+class Block:
+    """One block of a block fit: its ``name``, its coordinates ``index`` ``(b,)`` (0-based,
+    ascending) and the objective column it is searched on (None: the fitness)."""
+
+    def __init__(self, name: str, index, column: int | None):
+        self.name, self.index, self.column = name, np.asarray(index, dtype=np.intp), column
+
+    def __repr__(self) -> str:
+        return f"Block({self.name!r}, {self.index.tolist()}, column={self.column})"
+
+
+def respiration_blocks() -> list[Block]:
+    """The respiration model's split: the diaphragm's 11 parameters on its E_RMS
+    (column 0), then the liver's limits and ``d_diaph`` on the liver's (column 1)."""
+    from ..model.parameters import INDEX, NAMES, limit_names
+    from ..organs import DEFORMED
+
+    if tuple(DEFORMED) != ("diaphragm", "liver"):  # pragma: no cover - organ table error
+        raise SettingsError(f"blocks 'respiration' expects the objectives (diaphragm, liver); got {DEFORMED}")
+    liver = sorted([INDEX[n] for n in limit_names("liver")] + [INDEX["d_diaph"]])
+    diaphragm = [i for i in range(len(NAMES)) if i not in liver]
+    return [Block("diaphragm", diaphragm, 0), Block("liver", liver, 1)]
+
+
+def _block_parts(text: str) -> list[tuple[str, list[int], int | None]]:
+    """``"0-2,14:1;3"`` -> ``[("0-2,14:1", [0, 1, 2, 14], 1), ("3", [3], None)]``;
+    SettingsError for text that is not coordinates and ranges with an optional column."""
+    out = []
+    for part in text.split(";"):
+        coords, _, column = part.partition(":")
+        index = []
+        try:
+            for item in coords.split(","):
+                lo, dash, hi = item.strip().partition("-")
+                index.extend(range(int(lo), int(hi) + 1) if dash else [int(lo)])
+            col = int(column) if column.strip() else None
+        except ValueError:
+            raise SettingsError(f"blocks: {part.strip()!r} in {text!r} is not a list of coordinates with an optional "
+                                "\":column\"; e.g. \"0-2,14:1;3-13:0\", \"respiration\" or \"none\"") from None
+        out.append((part, index, col))
+    return out
+
+
+def parse_blocks(text: str, dim: int, n_objectives: int) -> list[Block]:
+    """The blocks of the setting ``blocks`` for ``dim`` coordinates and ``n_objectives``
+    columns: ``"none"`` -> ``[]`` (no blocks: every stage searches all coordinates);
+    ``"respiration"`` -> :func:`respiration_blocks` (15 coordinates, 2 columns);
+    ``"0-2,14:1;3-13:0"`` -> blocks in that order, then a block ``"rest"`` of the
+    coordinates none names (module docstring). SettingsError for a coordinate out of
+    range or repeated, a column out of range, or a block of fewer than 2 coordinates."""
+    text = str(text).strip()
+    if text in ("", "none"):
+        return []
+    if text == "respiration":
+        from ..model.parameters import N_PARAMETERS
+
+        if dim != N_PARAMETERS or n_objectives != 2:
+            raise SettingsError(f"blocks 'respiration' is for the {N_PARAMETERS} respiration parameters and the two "
+                                f"organs' E_RMS; this objective has {dim} dimensions and {n_objectives} objective(s); "
+                                "give the blocks as coordinates, e.g. \"0-1:0;2-3:1\", or \"none\"")
+        return respiration_blocks()
+    blocks, seen = [], []
+    for k, (part, index, col) in enumerate(_block_parts(text), 1):
+        bad = [i for i in index if not 0 <= i < dim]
+        if bad:
+            raise SettingsError(f"blocks: coordinate {bad[0]} in {part.strip()!r} is outside 0..{dim - 1} "
+                                f"(this objective has {dim} dimensions)")
+        if col is not None and not 0 <= col < n_objectives:
+            raise SettingsError(f"blocks: column {col} in {part.strip()!r} is outside 0..{n_objectives - 1} "
+                                f"(this objective has {n_objectives} objective(s))")
+        seen.extend(index)
+        blocks.append(Block(f"block {k}", sorted(set(index)), col))
+    repeated = sorted({i for i in seen if seen.count(i) > 1})
+    if repeated:
+        raise SettingsError(f"blocks {text!r}: a coordinate may be in one block only; repeated: {repeated}")
+    rest = sorted(set(range(dim)) - set(seen))
+    if rest:
+        blocks.append(Block("rest", rest, None))
+    small = [b for b in blocks if len(b.index) < 2]
+    if small:
+        raise SettingsError(f"blocks {text!r}: {small[0].name} has the one coordinate {small[0].index.tolist()}; "
+                            "pycma's CMA-ES needs at least 2 per block: join it to another block")
+    return blocks
 
 
 class NormalAngles:
@@ -141,6 +244,23 @@ class _Cube:
         return np.atleast_2d(U)
 
 
+class _BlockChart:
+    """One block's coordinates ``z`` ``(b,)`` inside the full cube: the other coordinates
+    are those of ``base`` ``(d,)``."""
+
+    def __init__(self, block: Block, base: np.ndarray):
+        self.block, self.base, self.dim = block, np.array(base, dtype=np.float64), len(block.index)
+
+    def to_u(self, Z):
+        Z = np.atleast_2d(Z)
+        U = np.repeat(self.base[None, :], Z.shape[0], axis=0)
+        U[:, self.block.index] = Z
+        return U
+
+    def to_z(self, U):
+        return np.atleast_2d(U)[:, self.block.index]
+
+
 class _Search:
     """One CMA-ES of a stage, and what the stage's end rules read from it: its best
     fitness and point, the stall count (generations in which neither the best nor the
@@ -149,19 +269,19 @@ class _Search:
 
     def __init__(self, cma: CMARun):
         self.cma = cma
-        self.best, self.best_z = math.inf, None
+        self.best, self.best_z, self.best_u = math.inf, None, None
         self.best_ref = self.median_ref = math.inf
         self.stall = 0
         self.sigma_start = cma.sigma
         self.evals = 0
         self.ended: str | None = None
 
-    def tell(self, Z: np.ndarray, fitness: np.ndarray, stall_tol: float) -> None:
+    def tell(self, Z: np.ndarray, U: np.ndarray, fitness: np.ndarray, stall_tol: float) -> None:
         self.cma.tell(fitness)
         self.evals += len(fitness)
         i = int(np.argmin(fitness))
         if fitness[i] < self.best:
-            self.best, self.best_z = float(fitness[i]), Z[i].copy()
+            self.best, self.best_z, self.best_u = float(fitness[i]), Z[i].copy(), U[i].copy()
         median = float(np.median(fitness))
         better = False
         if self.best < self.best_ref - stall_tol:
@@ -173,8 +293,8 @@ class _Search:
 
 class StagedCMA(Optimizer):
     """CMA-ES in stages: smooth membership with narrowing ramps, then the problem's
-    own model, optionally a polish, with IPOP restarts of the whole plan (module
-    docstring)."""
+    own model, optionally a polish, with IPOP restarts of the whole plan; optionally
+    block by block (module docstring)."""
 
     name = "staged-cma"
     summary = ("CMA-ES (pycma) through a continuation from smooth to the problem's own membership, "
@@ -219,6 +339,10 @@ class StagedCMA(Optimizer):
         Setting("parametrization", str, "cube",
                 "cube = the 15 parameters' unit cube; normal-angles = the plane normal as two angles (14 dimensions)",
                 choices=("cube", "normal-angles")),
+        Setting("blocks", str, "none",
+                "fit block by block: none = all coordinates in every stage; respiration = the diaphragm's 11 "
+                "parameters on its E_RMS, then the liver's 4 on its E_RMS; or coordinates per block with the "
+                "objective column, e.g. \"0-2,14:1;3-13:0\""),
     )
 
     # -- life cycle -------------------------------------------------------------
@@ -226,8 +350,15 @@ class StagedCMA(Optimizer):
     def _setup(self) -> None:
         s = self.settings
         self._ramps = parse_ramps(s["ramps"])
-        self._chart = NormalAngles(self.bounds) if s["parametrization"] == "normal-angles" else _Cube(self.dim)
-        self._popsize0 = s["population_size"] or default_population(self._chart.dim)
+        self._blocks = parse_blocks(s["blocks"], self.dim, self.n_objectives)
+        if self._blocks and s["parametrization"] != "cube":
+            raise SettingsError(f"{self.label()}: blocks {s['blocks']!r} search the unit cube's coordinates; "
+                                f"parametrization {s['parametrization']!r} cannot be combined with them (use "
+                                "parametrization=\"cube\" or blocks=\"none\")")
+        self._full_chart = NormalAngles(self.bounds) if s["parametrization"] == "normal-angles" else _Cube(self.dim)
+        self._chart = self._full_chart
+        self._popsize0 = s["population_size"]
+        self._block_best: dict[int, float] = {}  # per block, the best block fitness of all plans
         self._restart = 0
         self._stage_count = 0          # stages begun, over all plans
         self._own = None               # (u, F, fitness) of the best on the own model
@@ -237,16 +368,34 @@ class StagedCMA(Optimizer):
 
     def _check_settings(self, values: dict) -> None:
         parse_ramps(values["ramps"])
+        if str(values["blocks"]).strip() not in ("", "none", "respiration"):  # the syntax; the ranges at setup
+            _block_parts(str(values["blocks"]).strip())
+
+    def _popsize(self, dim: int) -> int:
+        """The population of a plan's first stage searching ``dim`` coordinates (IPOP)."""
+        return int(round((self._popsize0 or default_population(dim)) * self.settings["incpopsize"] ** self._restart))
+
+    def _stages(self, block: int | None) -> list[tuple]:
+        return [("smooth", r, block) for r in self._ramps] + [("own", None, block)]
 
     def _begin_plan(self) -> None:
         s = self.settings
-        popsize = int(round(self._popsize0 * s["incpopsize"] ** self._restart))
-        self._plan = [("smooth", r) for r in self._ramps] + [("own", None)]
+        if self._blocks:
+            self._plan = [st for b in range(len(self._blocks)) for st in self._stages(b)]
+        else:
+            self._plan = self._stages(None)
         if s["polish_sigma"] is not None:
-            self._plan.append(("polish", None))
+            self._plan.append(("polish", None, None))
         self._index = 0
-        searches = [CMARun(self.rng.random(self._chart.dim), s["sigma0"], popsize=popsize, rng=self.rng)
-                    for _ in range(s["starts"])]
+        if self._blocks:  # a new random point in the first block; the others from the best so far
+            start = self.rng.random(self.dim)
+            base = start if self._own is None else self._own[0].copy()
+            base[self._blocks[0].index] = start[self._blocks[0].index]
+            self._chart = _BlockChart(self._blocks[0], base)
+        popsize = self._popsize(self._chart.dim)
+        searches = [CMARun(self._chart.to_z(base[None, :])[0] if self._blocks and k == 0
+                           else self.rng.random(self._chart.dim), s["sigma0"], popsize=popsize, rng=self.rng)
+                    for k in range(s["starts"])]
         self._begin_stage(searches, carry=None)
 
     def _begin_stage(self, searches, carry) -> None:
@@ -259,10 +408,15 @@ class StagedCMA(Optimizer):
     def _kind(self) -> str:
         return self._plan[self._index][0]
 
+    @property
+    def _block(self) -> Block | None:
+        b = self._plan[self._index][2]
+        return None if b is None else self._blocks[b]
+
     def model_overrides(self) -> dict | None:
         """The model settings of the current stage: smooth membership with the stage's
         ramp, or None (the problem's own) for the own stage and the polish."""
-        kind, ramp = self._plan[self._index]
+        kind, ramp, _ = self._plan[self._index]
         return {"membership": "smooth", "ramp_mm": ramp} if kind == "smooth" else None
 
     # -- ask / tell -------------------------------------------------------------
@@ -288,9 +442,11 @@ class StagedCMA(Optimizer):
         return U if max_n is None else U[:max_n]
 
     def _tell(self, U, F, fitness):
-        kind, ramp = self._plan[self._index]
+        kind, ramp, _ = self._plan[self._index]
+        block = self._block
         self._told_stage = {"stage": int(self._stage_count), "stage_kind": kind, "ramp_mm": ramp,
-                            "restart": int(self._restart)}
+                            "restart": int(self._restart), "block": None if block is None else block.name}
+        searched = fitness if block is None or block.column is None else F[:, block.column]
         n = U.shape[0]
         i = int(np.argmin(fitness))
         if self._kind != "smooth" and (self._own is None or fitness[i] < self._own[2]):
@@ -299,7 +455,7 @@ class StagedCMA(Optimizer):
         if n == self._asked_z.shape[0]:  # a generation cut short by the budget is not told: the run ends
             self._carry_z = None
             for search, a, b in self._rows:
-                search.tell(self._asked_z[a:b], fitness[a:b], self.settings["stall_tol"])
+                search.tell(self._asked_z[a:b], U[a:b], searched[a:b], self.settings["stall_tol"])
                 search.ended = self._search_end(search)
             lead = self._leader()
             self._told_stage.update(sigma=lead.cma.sigma, popsize=int(lead.cma.popsize),
@@ -310,6 +466,14 @@ class StagedCMA(Optimizer):
                                  f"all {len(self._searches)} searches ended; the best goes on ({lead.ended})")
         if self._own is not None:  # the reported best is the best on the problem's own model
             self._best_u, self._best_F, self._best_fit = self._own[0].copy(), self._own[1].copy(), self._own[2]
+
+    def _block_improved(self, block: int, lead: "_Search") -> bool:
+        """Whether the block that just ended beat (by ``stall_tol``) the best of that block
+        in earlier plans; only a plan's first block can fail (the later ones go on from
+        it). Records its best."""
+        before = self._block_best.get(block, math.inf)
+        self._block_best[block] = min(before, lead.best)
+        return block != 0 or lead.best < before - self.settings["stall_tol"]
 
     def _leader(self) -> "_Search":
         return min(self._searches, key=lambda s: s.best)
@@ -333,7 +497,12 @@ class StagedCMA(Optimizer):
         self._last_end = why
         lead = self._leader()
         best_z = lead.best_z
+        done = self._plan[self._index][2]
         self._index += 1
+        if self._index < len(self._plan) and done is not None and self._plan[self._index][2] != done:
+            if not self._block_improved(done, lead):
+                self._last_end = f"{why}; no better than an earlier plan's {self._blocks[done].name} block: restart"
+                self._index = len(self._plan)
         if self._index >= len(self._plan):
             if self._restart >= s["restarts"]:
                 self._index -= 1
@@ -343,6 +512,19 @@ class StagedCMA(Optimizer):
             self._begin_plan()
             return
         popsize = lead.cma.popsize
+        if self._plan[self._index][2] != done:  # the next block (or the polish on all coordinates)
+            base = lead.best_u
+            block = self._block
+            self._chart = self._full_chart if block is None else _BlockChart(block, base)
+            if self._kind == "polish":
+                own_z = self._chart.to_z(self._own[0][None, :])[0]
+                self._begin_stage([CMARun(own_z, s["polish_sigma"], popsize=self._popsize(self.dim), rng=self.rng)],
+                                  carry=own_z)
+                return
+            z = self._chart.to_z(base[None, :])[0]
+            self._begin_stage([CMARun(z, s["sigma0"], popsize=self._popsize(self._chart.dim), rng=self.rng)],
+                              carry=z)
+            return
         if self._kind == "polish":
             own_z = self._chart.to_z(self._own[0][None, :])[0]
             self._begin_stage([CMARun(own_z, s["polish_sigma"], popsize=popsize, rng=self.rng)], carry=own_z)
@@ -354,18 +536,21 @@ class StagedCMA(Optimizer):
     # -- statistics -------------------------------------------------------------
 
     def info(self) -> dict:
-        """The stage the last batch ran in (index over all plans, kind, ramp, restart),
+        """The stage the last batch ran in (index over all plans, kind, ramp, restart, the
+        block's name or None for all coordinates),
         why that stage ended with this batch (None: it goes on), and its CMA-ES's step
         size, population and axis ratio (of the search with the best fitness, when a
         plan's first stage runs several), and how many searches the batch held."""
         told = getattr(self, "_told_stage", None) or {}
-        return {"stage": None, "stage_kind": None, "ramp_mm": None, "restart": None, "sigma": None, "popsize": None,
+        return {"stage": None, "stage_kind": None, "ramp_mm": None, "restart": None, "block": None,
+                "sigma": None, "popsize": None,
                 "axis_ratio": None, "searches": None, **told, "stage_end": self._last_end}
 
 
 def stage_summary(history) -> list[dict]:
     """The stages of a staged run from its history entries (``info`` with ``stage``):
-    per stage its index, kind, ramp (mm), restart, the evaluations at its end, the
+    per stage its index, kind, ramp (mm), restart, block (its name; None: all
+    coordinates, or a run without blocks), the evaluations at its end, the
     best errors then (``best_rms_mm``) and why it ended (None: the run ended in it).
     An empty list for a history without stages."""
     out: list[dict] = []
@@ -375,7 +560,8 @@ def stage_summary(history) -> list[dict]:
             return []
         if not out or out[-1]["stage"] != info["stage"]:
             out.append({"stage": info["stage"], "kind": info.get("stage_kind"), "ramp_mm": info.get("ramp_mm"),
-                        "restart": info.get("restart"), "start_evaluations": None, "ended": None})
+                        "restart": info.get("restart"), "block": info.get("block"), "start_evaluations": None,
+                        "ended": None})
         out[-1]["end_evaluations"] = entry.get("evaluations")
         out[-1]["best_rms_mm"] = entry.get("best_rms_mm")
         if info.get("stage_end"):
