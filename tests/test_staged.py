@@ -227,6 +227,11 @@ def test_blocks_are_read_from_the_setting_and_bad_ones_are_errors():
         parse_blocks("0-2", 4, 1)
     with pytest.raises(SettingsError, match="not a list of coordinates"):
         get_optimizer("staged-cma", blocks="0-x").validated_settings()
+    with pytest.raises(SettingsError, match="gives ramps per block"):
+        get_optimizer("staged-cma", ramps="8;none").validated_settings()
+    with pytest.raises(SettingsError, match="gives 3 lists of ramps for 2 blocks"):
+        get_optimizer("staged-cma", blocks="0-1:0", ramps="8;4;none").setup(
+            [(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
     with pytest.raises(SettingsError, match="cannot be combined"):
         get_optimizer("staged-cma", blocks="respiration", parametrization="normal-angles").setup(
             [(0.0, 1.0)] * 15, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
@@ -277,6 +282,10 @@ def test_a_block_fit_with_smooth_stages_and_a_polish_is_reproducible_and_resumes
     order = list(dict.fromkeys(kinds))
     assert order[:5] == [("smooth", "block 1"), ("own", "block 1"), ("smooth", "rest"), ("own", "rest"),
                          ("polish", None)]
+    per_block = run(get_optimizer("staged-cma", blocks="0-1:0", ramps="8,2;none", stall_generations=4, restarts=0),
+                    ModelObjective(), budget=3000, seed=7)
+    assert list(dict.fromkeys((r.info["stage_kind"], r.info["ramp_mm"], r.info["block"]) for r in per_block.history)) == [
+        ("smooth", 8.0, "block 1"), ("smooth", 2.0, "block 1"), ("own", None, "block 1"), ("own", None, "rest")]
     saved = {}
 
     def keep(state, record):

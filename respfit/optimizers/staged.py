@@ -56,7 +56,8 @@ limits or ``d_diaph``; so the diaphragm block searches those 11 on the diaphragm
 E_RMS alone, then the liver block the other 4 on the liver's E_RMS with the diaphragm
 fixed. Each block runs the stages above (smooth ramps, then the own model) on its
 coordinates; a plan is the blocks in order, then the optional polish on all
-coordinates and the fitness. A restart (IPOP) begins the plan again from a new random
+coordinates and the fitness (``ramps`` may give each block its own ramps, e.g.
+``"8,2;none"``: smooth stages for the diaphragm only). A restart (IPOP) begins the plan again from a new random
 point in the first block (the other blocks' coordinates kept from the best point so
 far); when its first block ends no better (by ``stall_tol``) than an earlier plan's,
 the later blocks are skipped and the next restart begins. An explicit split is
@@ -311,7 +312,8 @@ class StagedCMA(Optimizer):
         Setting("sigma0", float, 0.25, "initial step size of each plan, as a fraction of each parameter's range",
                 low=0.0, high=1.0, low_open=True),
         Setting("ramps", str, "8,2",
-                "smooth stages' ramp widths (mm), widest first, before the problem's own model; none: no smooth stage"),
+                "smooth stages' ramp widths (mm), widest first, before the problem's own model; none: no smooth "
+                "stage; with blocks, one list per block separated by ';' (e.g. \"8,2;none\") or one for all"),
         Setting("stage_budget", float, 0.25,
                 "at most this share of the run's budget per smooth stage", low=0.0, high=1.0, low_open=True),
         Setting("stage_shrink", float, 4.0,
@@ -349,8 +351,8 @@ class StagedCMA(Optimizer):
 
     def _setup(self) -> None:
         s = self.settings
-        self._ramps = parse_ramps(s["ramps"])
         self._blocks = parse_blocks(s["blocks"], self.dim, self.n_objectives)
+        self._ramps = self._block_ramps(s["ramps"], len(self._blocks))
         if self._blocks and s["parametrization"] != "cube":
             raise SettingsError(f"{self.label()}: blocks {s['blocks']!r} search the unit cube's coordinates; "
                                 f"parametrization {s['parametrization']!r} cannot be combined with them (use "
@@ -367,7 +369,12 @@ class StagedCMA(Optimizer):
         self._begin_plan()
 
     def _check_settings(self, values: dict) -> None:
-        parse_ramps(values["ramps"])
+        parts = str(values["ramps"]).split(";")
+        for part in parts:
+            parse_ramps(part)
+        if len(parts) > 1 and str(values["blocks"]).strip() in ("", "none"):
+            raise SettingsError(f"{self.label()}: ramps {values['ramps']!r} gives ramps per block (\";\"), but "
+                                "blocks is none; give one list of ramps, e.g. \"8,2\"")
         if str(values["blocks"]).strip() not in ("", "none", "respiration"):  # the syntax; the ranges at setup
             _block_parts(str(values["blocks"]).strip())
 
@@ -375,8 +382,20 @@ class StagedCMA(Optimizer):
         """The population of a plan's first stage searching ``dim`` coordinates (IPOP)."""
         return int(round((self._popsize0 or default_population(dim)) * self.settings["incpopsize"] ** self._restart))
 
+    def _block_ramps(self, text: str, n_blocks: int) -> list[tuple[float, ...]]:
+        """The smooth stages' ramps of each block (one list for a fit without blocks): the
+        setting's ``;``-separated lists, one per block, or one list for every block."""
+        parts = [parse_ramps(part) for part in str(text).split(";")]
+        if len(parts) == 1:
+            return parts * max(n_blocks, 1)
+        if len(parts) != n_blocks:
+            raise SettingsError(f"{self.label()}: ramps {text!r} gives {len(parts)} lists of ramps for "
+                                f"{n_blocks} blocks; give one per block, or one for all")
+        return parts
+
     def _stages(self, block: int | None) -> list[tuple]:
-        return [("smooth", r, block) for r in self._ramps] + [("own", None, block)]
+        ramps = self._ramps[0 if block is None else block]
+        return [("smooth", r, block) for r in ramps] + [("own", None, block)]
 
     def _begin_plan(self) -> None:
         s = self.settings
