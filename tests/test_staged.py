@@ -301,3 +301,31 @@ def test_a_block_fit_with_smooth_stages_and_a_polish_is_reproducible_and_resumes
 @parametrize_with_checks([("staged-cma", {"blocks": "0-1:0", "ramps": "none", "polish_sigma": 0.05})])
 def test_conformance_of_a_block_fit(optimizer, check):
     check(optimizer)
+
+
+@pytest.mark.slow
+def test_a_respiration_block_fit_on_a_real_bundle_keeps_the_diaphragm_apart(toy_bundle):
+    """On a real bundle: the diaphragm's E_RMS does not move with the liver block's
+    parameters (what the split relies on); the blocks run in order, each generation
+    saying which, and the best is scored on the problem's own model."""
+    from respfit.patient import load_patient
+    from respfit.problem import RespirationProblem
+    from respfit.optimizers.staged import respiration_blocks
+
+    problem = RespirationProblem(load_patient(toy_bundle.path), "exhale")
+    dia, liv = respiration_blocks()
+    rng = np.random.default_rng(0)
+    U = np.repeat(rng.random((1, 15)), 6, axis=0)
+    U[:, liv.index] = rng.random((6, len(liv.index)))
+    F = problem.evaluate(problem.space.from_unit(U))
+    assert np.all(F[:, 0] == F[0, 0]) and np.ptp(F[:, 1]) > 0.0
+
+    opt = get_optimizer("staged-cma", blocks="respiration", ramps="8;none", population_size=6, stall_generations=3,
+                        restarts=0, polish_sigma=0.02)
+    res = run(opt, problem, budget=400, seed=2)
+    order = list(dict.fromkeys((r.info["stage_kind"], r.info["block"]) for r in res.history))
+    assert order[:3] == [("smooth", "diaphragm"), ("own", "diaphragm"), ("own", "liver")]
+    liver_rows = [r for r in res.history if r.info["block"] == "liver"]
+    assert liver_rows and liver_rows[0].batch == 6 + 1  # its population, and the diaphragm block's best again
+    assert res.fitness == min(r.best_fitness for r in res.history)
+    assert res.objectives.tolist() == pytest.approx(problem.errors(res.x).tolist(), abs=1e-12)
