@@ -284,8 +284,9 @@ def test_a_block_fit_with_smooth_stages_and_a_polish_is_reproducible_and_resumes
                          ("polish", None)]
     per_block = run(get_optimizer("staged-cma", blocks="0-1:0", ramps="8,2;none", stall_generations=4, restarts=0),
                     ModelObjective(), budget=3000, seed=7)
-    assert list(dict.fromkeys((r.info["stage_kind"], r.info["ramp_mm"], r.info["block"]) for r in per_block.history)) == [
-        ("smooth", 8.0, "block 1"), ("smooth", 2.0, "block 1"), ("own", None, "block 1"), ("own", None, "rest")]
+    ran = [(r.info["stage_kind"], r.info["ramp_mm"], r.info["block"]) for r in per_block.history]
+    assert list(dict.fromkeys(ran)) == [("smooth", 8.0, "block 1"), ("smooth", 2.0, "block 1"),
+                                        ("own", None, "block 1"), ("own", None, "rest")]
     saved = {}
 
     def keep(state, record):

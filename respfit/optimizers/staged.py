@@ -55,9 +55,9 @@ the respiration model: the diaphragm's E_RMS depends only on its own 11 paramete
 limits or ``d_diaph``; so the diaphragm block searches those 11 on the diaphragm's
 E_RMS alone, then the liver block the other 4 on the liver's E_RMS with the diaphragm
 fixed. Each block runs the stages above (smooth ramps, then the own model) on its
-coordinates; a plan is the blocks in order, then the optional polish on all
-coordinates and the fitness (``ramps`` may give each block its own ramps, e.g.
-``"8,2;none"``: smooth stages for the diaphragm only). A restart (IPOP) begins the plan again from a new random
+coordinates (``ramps`` may give each block its own: ``"8,2;none"``, smooth stages for
+the diaphragm only); a plan is the blocks in order, then the optional polish on all
+coordinates and the fitness. A restart (IPOP) begins the plan again from a new random
 point in the first block (the other blocks' coordinates kept from the best point so
 far); when its first block ends no better (by ``stall_tol``) than an earlier plan's,
 the later blocks are skipped and the next restart begins. An explicit split is
