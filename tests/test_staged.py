@@ -221,8 +221,9 @@ def test_blocks_are_read_from_the_setting_and_bad_ones_are_errors():
         parse_blocks("0-1;7", 4, 1)
     with pytest.raises(SettingsError, match="column 2 .* outside 0..1"):
         parse_blocks("0-1:2", 4, 2)
-    with pytest.raises(SettingsError, match="repeated: \\[1\\]"):
-        parse_blocks("0-1;1-2", 4, 1)
+    again = parse_blocks("0-1;1-3:0", 4, 1)  # a coordinate searched again in a later block: no rest
+    assert [(b.name, b.index.tolist(), b.column) for b in again] == [("block 1", [0, 1], None),
+                                                                     ("block 2", [1, 2, 3], 0)]
     with pytest.raises(SettingsError, match="rest has the one coordinate \\[3\\]"):
         parse_blocks("0-2", 4, 1)
     with pytest.raises(SettingsError, match="not a list of coordinates"):
@@ -329,4 +330,145 @@ def test_a_respiration_block_fit_on_a_real_bundle_keeps_the_diaphragm_apart(toy_
     liver_rows = [r for r in res.history if r.info["block"] == "liver"]
     assert liver_rows and liver_rows[0].batch == 6 + 1  # its population, and the diaphragm block's best again
     assert res.fitness == min(r.best_fitness for r in res.history)
+    assert res.objectives.tolist() == pytest.approx(problem.errors(res.x).tolist(), abs=1e-12)
+
+
+def _limits_objective(seen):
+    """15 coordinates in the unit cube, two columns: the first moves with coordinates
+    3-13, the second with 0-2 and 14 (the respiration split's shape); records each batch."""
+    def errors(X):
+        seen.append(np.array(X))
+        return np.stack([((X[:, 3:14] - 0.3) ** 2).sum(axis=1), ((X[:, [0, 1, 2, 14]] - 0.6) ** 2).sum(axis=1)],
+                        axis=1)
+    return FunctionObjective(errors, [(0, 1)] * 15, n_objectives=2, scalarization=WeightedSum([0.5, 0.5]),
+                             vectorized=True)
+
+
+def test_the_limits_scales_map_the_six_limits_only_and_invert():
+    from respfit.model.parameters import INDEX, limit_names
+    from respfit.optimizers.staged import LimitsScale, respiration_limits
+
+    limits = respiration_limits()
+    assert [INDEX[n] for n in limit_names("liver") + limit_names("diaphragm")] == limits
+    W = np.random.default_rng(0).random((50, 15))
+    cols = np.arange(15)
+    for kind in ("linear", "sqrt", "log"):
+        scale = LimitsScale(kind, limits)
+        U = scale.to_u(W, cols)
+        assert np.array_equal(U[:, 6:], W[:, 6:])
+        assert np.allclose(scale.to_w(U, cols), W, atol=1e-12)
+        assert scale.to_u(np.array([[0.0, 1.0]]), [3, 4]).tolist() == [[0.0, 1.0]]  # the bounds stay
+    assert np.allclose(LimitsScale("sqrt", limits).to_u(W, cols)[:, :6], W[:, :6] ** 2)
+    assert LimitsScale("log", limits).to_u(np.array([[0.5]]), [5])[0, 0] == pytest.approx(9 / 99)
+    assert LimitsScale("sqrt", limits).to_u(np.array([[0.5]]), [7])[0, 0] == 0.5  # not a limit
+    with pytest.raises(SettingsError, match="limits_scale: 'cube' is not one of linear, sqrt, log"):
+        LimitsScale("cube", limits)
+
+
+def test_a_limits_scale_searches_its_cube_and_asks_for_the_problem_s_units():
+    """Same seed, same search: the sqrt run asks for the linear run's limits squared,
+    the other coordinates unchanged; the result is reported in the problem's units."""
+    asked = {}
+    for kind in ("linear", "sqrt"):
+        asked[kind] = seen = []
+        res = run(get_optimizer("staged-cma", ramps="none", limits_scale=kind, restarts=0), _limits_objective(seen),
+                  budget=300, seed=4)
+        assert res.history[0].info["limits_scale"] == kind
+    lin, sq = asked["linear"][0], asked["sqrt"][0]
+    assert np.allclose(sq[:, :6], lin[:, :6] ** 2) and np.array_equal(sq[:, 6:], lin[:, 6:])
+    with pytest.raises(SettingsError, match="limits_scale 'sqrt' is for the 15 respiration parameters"):
+        run(get_optimizer("staged-cma", limits_scale="sqrt"), FunctionObjective(lambda x: float(x @ x), [(-1, 1)] * 4),
+            budget=50, seed=0)
+    with pytest.raises(SettingsError, match="limits_scale"):
+        get_optimizer("staged-cma", limits_scale="quadratic").validated_settings()
+
+
+def test_limits_start_holds_the_limits_in_blocks_that_do_not_search_them():
+    seen = []
+    opt = get_optimizer("staged-cma", blocks="6-13:0;3-5:0;0-2,14:1", ramps="none", limits_start=0.5,
+                        stall_generations=5, restarts=1)
+    res = run(opt, _limits_objective(seen), budget=3000, seed=3)
+    blocks = [r.info["block"] for r in res.history]
+    first = np.vstack(seen[:blocks.index("block 2")])
+    assert np.all(first[:, :6] == 0.5) and np.ptp(first[:, 6:14], axis=0).min() > 0.0
+    assert res.history[0].info["limits_start"] == 0.5
+    restart = [i for i, r in enumerate(res.history) if r.info["restart"] == 1]
+    assert restart and np.all(seen[restart[0]][:, :6] == 0.5)  # every plan starts its limits there
+    assert np.allclose(res.x[3:14], 0.3, atol=0.05)
+    with pytest.raises(SettingsError, match="limits_start 0.5 sets the material limits .* blocks is none"):
+        run(get_optimizer("staged-cma", limits_start=0.5), _limits_objective([]), budget=50, seed=0)
+    with pytest.raises(SettingsError, match="limits_start"):
+        get_optimizer("staged-cma", blocks="respiration", limits_start=1.5).validated_settings()
+
+
+def test_a_later_block_may_search_coordinates_again_from_the_best_with_its_own_step():
+    seen = {}
+    for steps in ("none;0.02", "none"):
+        seen[steps] = batches = []
+
+        def errors(X, batches=batches):
+            batches.append(np.array(X))
+            return coupled_errors(X)
+
+        obj = FunctionObjective(errors, [(-1, 1)] * 4, n_objectives=2, scalarization=WeightedSum([0.5, 0.5]),
+                                vectorized=True)
+        res = run(get_optimizer("staged-cma", blocks="2-3:1;0-3", ramps="none", block_sigma=steps, restarts=0),
+                  obj, budget=2000, seed=5)
+        blocks = [r.info["block"] for r in res.history]
+        second = blocks.index("block 2")
+        first_best = res.history[second - 1].best_x
+        batch = batches[second]
+        assert np.array_equal(batch[0], first_best)  # block 1's best, scored again, is where block 2 starts
+        assert np.ptp(batch[1:], axis=0).min() > 0.0  # all four coordinates move in block 2
+        if steps == "none;0.02":
+            assert res.history[second].info["sigma"] < 0.03
+            spread = np.ptp(batch[1:], axis=0).max()
+    assert spread < 0.5 * np.ptp(seen["none"][second][1:], axis=0).max()
+    with pytest.raises(SettingsError, match="block_sigma 'none;0.1;0.1' gives 3 step\\(s\\) for 2 blocks"):
+        get_optimizer("staged-cma", blocks="0-1:0", block_sigma="none;0.1;0.1").setup(
+            [(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
+    with pytest.raises(SettingsError, match="block_sigma: '2' in 'none;2' is not a step in \\(0, 1\\]"):
+        get_optimizer("staged-cma", blocks="0-1:0", block_sigma="none;2").setup(
+            [(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
+    with pytest.raises(SettingsError, match="gives steps per block, but blocks is none"):
+        get_optimizer("staged-cma", block_sigma="0.1").setup(
+            [(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=1)
+
+
+@pytest.mark.slow
+def test_a_held_limits_block_fit_on_a_real_bundle_holds_then_searches_them(toy_bundle):
+    """On a real bundle: the diaphragm's plane, ribs and force first with every limit at
+    the start value (the problem is asked for them in its own units: a quarter of rest
+    length), then the diaphragm's 11 from there with a smaller step, then the liver."""
+    from respfit.model.parameters import INDEX, limit_names
+    from respfit.patient import load_patient
+    from respfit.problem import RespirationProblem
+
+    problem = RespirationProblem(load_patient(toy_bundle.path), "exhale")
+    asked = []
+
+    class Recording:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def with_model_settings(self, overrides):
+            return Recording(self.inner.with_model_settings(overrides))
+
+        def evaluate(self, X):
+            asked.append(np.array(X))
+            return self.inner.evaluate(X)
+
+    opt = get_optimizer("staged-cma", blocks="6-13:0;3-13:0;0-2,14:1", ramps="none", limits_start=0.5,
+                        block_sigma="none;0.05;none", population_size=6, stall_generations=3, restarts=0)
+    res = run(opt, Recording(problem), budget=300, seed=1)
+    blocks = [r.info["block"] for r in res.history]
+    assert blocks[0] == "block 1" and "block 2" in blocks
+    limits = [INDEX[n] for o in ("liver", "diaphragm") for n in limit_names(o)]
+    first = np.vstack(asked[:blocks.index("block 2")])
+    assert np.allclose(first[:, limits], 0.25)
+    second = np.vstack(asked[blocks.index("block 2") + 1:])
+    assert np.ptp(second[:, limits[3:]], axis=0).min() > 0.0 and res.history[blocks.index("block 2")].info["sigma"] < 0.06
     assert res.objectives.tolist() == pytest.approx(problem.errors(res.x).tolist(), abs=1e-12)

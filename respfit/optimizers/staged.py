@@ -63,8 +63,21 @@ far); when its first block ends no better (by ``stall_tol``) than an earlier pla
 the later blocks are skipped and the next restart begins. An explicit split is
 ``"0-2,14:1;3-13:0"``: blocks separated by ``;``, each a list of 0-based coordinates and
 ranges, ``:k`` the objective column it is searched on (no ``:k``: the fitness); the
-blocks run in the order given, a coordinate in one block at most; the coordinates no
-block names form a last block, ``"rest"``, searched on the fitness.
+blocks run in the order given; a later block may search a coordinate again (``"6-13:0;
+3-13:0;0-2,14:1"``: the diaphragm's plane, ribs and force, then its 11 together, then the
+liver's 4); the coordinates no block names form a last block, ``"rest"``, searched on
+the fitness.
+
+The material limits (both organs' compression, stretch and shear; 15 respiration
+parameters only) have two settings of their own. ``limits_scale`` is the scale they are
+searched on (:class:`LimitsScale`: ``linear``, ``sqrt`` or ``log``, which give the
+near-rigid limits more of the search's cube); the problem is still asked for its own
+parameters. ``limits_start`` (block fits) sets the limits of every plan's start to one
+unit-cube coordinate instead of a random one; a block that does not search them holds
+them there, so ``blocks = "6-13:0;3-13:0;0-2,14:1", limits_start = 0.5`` fits the
+diaphragm's plane, ribs and force with its limits at a quarter of rest length before it
+searches the limits: a random start of the limits near rigid leads a joint search into a
+near-rigid minimum where the rib set and a tilted plane stand in for the shear.
 """
 
 from __future__ import annotations
@@ -77,7 +90,7 @@ from ..errors import SettingsError
 from .base import Optimizer, Setting
 from .cmaes import CMARun, default_population
 
-__all__ = ["StagedCMA", "parse_ramps", "parse_blocks", "stage_summary", "NormalAngles", "Block"]
+__all__ = ["StagedCMA", "parse_ramps", "parse_blocks", "stage_summary", "NormalAngles", "Block", "LimitsScale"]
 
 KINDS = ("smooth", "own", "polish")
 
@@ -99,6 +112,18 @@ def parse_ramps(text: str) -> tuple[float, ...]:
             raise SettingsError(f"ramps: {v!r} in {text!r}: a ramp width must be a number > 0 (mm)")
         out.append(v)
     return tuple(out)
+
+
+def _step(part: str, text: str) -> float:
+    """One entry of ``block_sigma``: a number in (0, 1]; SettingsError otherwise."""
+    try:
+        v = float(part)
+    except ValueError:
+        v = math.nan
+    if not (0.0 < v <= 1.0):
+        raise SettingsError(f"block_sigma: {part!r} in {text!r} is not a step in (0, 1] (a fraction of the ranges) "
+                            "or none")
+    return v
 
 
 class Block:
@@ -149,8 +174,9 @@ def parse_blocks(text: str, dim: int, n_objectives: int) -> list[Block]:
     columns: ``"none"`` -> ``[]`` (no blocks: every stage searches all coordinates);
     ``"respiration"`` -> :func:`respiration_blocks` (15 coordinates, 2 columns);
     ``"0-2,14:1;3-13:0"`` -> blocks in that order, then a block ``"rest"`` of the
-    coordinates none names (module docstring). SettingsError for a coordinate out of
-    range or repeated, a column out of range, or a block of fewer than 2 coordinates."""
+    coordinates none names (module docstring); a coordinate may be in several blocks.
+    SettingsError for a coordinate out of range, a column out of range, or a block of
+    fewer than 2 coordinates."""
     text = str(text).strip()
     if text in ("", "none"):
         return []
@@ -173,9 +199,6 @@ def parse_blocks(text: str, dim: int, n_objectives: int) -> list[Block]:
                                 f"(this objective has {n_objectives} objective(s))")
         seen.extend(index)
         blocks.append(Block(f"block {k}", sorted(set(index)), col))
-    repeated = sorted({i for i in seen if seen.count(i) > 1})
-    if repeated:
-        raise SettingsError(f"blocks {text!r}: a coordinate may be in one block only; repeated: {repeated}")
     rest = sorted(set(range(dim)) - set(seen))
     if rest:
         blocks.append(Block("rest", rest, None))
@@ -232,6 +255,62 @@ class NormalAngles:
         return np.clip(Z, 0.0, 1.0)
 
 
+LIMITS_SCALES = ("linear", "sqrt", "log")
+LOG_RATIO = 100.0  # limits_scale "log": the cube's coordinate of a limit is log(1 + 99 u) / log(100)
+
+
+class LimitsScale:
+    """The scale the material limits are searched on: the search's coordinate ``w`` in
+    [0, 1] of a limit and the problem's unit-cube coordinate ``u`` of it (0: a limit of
+    0, rigid; 1: its upper bound); the other coordinates pass through.
+
+    - ``linear``: ``u = w``;
+    - ``sqrt``: ``u = w**2`` (the square root of the limit is searched linearly: the
+      near-rigid quarter of the range takes half of the search's);
+    - ``log``: ``u = (100**w - 1) / 99`` (the limit plus 1% of its range on a log scale).
+
+    index : the limits' coordinates among the problem's ``d`` (0-based)."""
+
+    def __init__(self, kind: str, index):
+        if kind not in LIMITS_SCALES:
+            raise SettingsError(f"limits_scale: {kind!r} is not one of {', '.join(LIMITS_SCALES)}")
+        self.kind, self.index = kind, np.asarray(index, dtype=np.intp)
+
+    def _columns(self, cols) -> np.ndarray:
+        return np.isin(np.asarray(cols), self.index)
+
+    def to_u(self, W: np.ndarray, cols) -> np.ndarray:
+        """``(m, len(cols))`` search coordinates of the problem's coordinates ``cols`` ->
+        their unit-cube coordinates."""
+        U = np.array(np.atleast_2d(W), dtype=np.float64)
+        mask = self._columns(cols)
+        if self.kind == "sqrt":
+            U[:, mask] = U[:, mask] ** 2
+        elif self.kind == "log":
+            U[:, mask] = np.clip(np.expm1(U[:, mask] * math.log(LOG_RATIO)) / (LOG_RATIO - 1.0), 0.0, 1.0)
+        return U
+
+    def to_w(self, U: np.ndarray, cols) -> np.ndarray:
+        """The inverse of :meth:`to_u` (``u`` clipped to [0, 1] first)."""
+        W = np.array(np.atleast_2d(U), dtype=np.float64)
+        mask = self._columns(cols)
+        u = np.clip(W[:, mask], 0.0, 1.0)
+        if self.kind == "sqrt":
+            W[:, mask] = np.sqrt(u)
+        elif self.kind == "log":
+            W[:, mask] = np.log1p(u * (LOG_RATIO - 1.0)) / math.log(LOG_RATIO)
+        return W
+
+
+def respiration_limits() -> list[int]:
+    """The coordinates of every deformed organ's material limits (compression, stretch,
+    shear) among the 15 respiration parameters."""
+    from ..model.parameters import INDEX, limit_names
+    from ..organs import DEFORMED
+
+    return sorted(INDEX[n] for organ in DEFORMED for n in limit_names(organ))
+
+
 class _Cube:
     """The identity parametrization."""
 
@@ -245,21 +324,37 @@ class _Cube:
         return np.atleast_2d(U)
 
 
+class _Scaled:
+    """A chart of all coordinates followed by the limits' scale: ``to_u`` the chart's
+    cube coordinates mapped through :class:`LimitsScale`."""
+
+    def __init__(self, chart, scale: LimitsScale, d: int):
+        self.chart, self.scale, self.cols, self.dim = chart, scale, np.arange(d), chart.dim
+
+    def to_u(self, Z):
+        return self.scale.to_u(self.chart.to_u(Z), self.cols)
+
+    def to_z(self, U):
+        return self.chart.to_z(self.scale.to_w(U, self.cols))
+
+
 class _BlockChart:
     """One block's coordinates ``z`` ``(b,)`` inside the full cube: the other coordinates
-    are those of ``base`` ``(d,)``."""
+    are those of ``base`` ``(d,)`` (unit cube); ``scale`` maps the block's limits."""
 
-    def __init__(self, block: Block, base: np.ndarray):
+    def __init__(self, block: Block, base: np.ndarray, scale: LimitsScale | None = None):
         self.block, self.base, self.dim = block, np.array(base, dtype=np.float64), len(block.index)
+        self.scale = scale
 
     def to_u(self, Z):
         Z = np.atleast_2d(Z)
         U = np.repeat(self.base[None, :], Z.shape[0], axis=0)
-        U[:, self.block.index] = Z
+        U[:, self.block.index] = Z if self.scale is None else self.scale.to_u(Z, self.block.index)
         return U
 
     def to_z(self, U):
-        return np.atleast_2d(U)[:, self.block.index]
+        Z = np.atleast_2d(U)[:, self.block.index]
+        return Z if self.scale is None else self.scale.to_w(Z, self.block.index)
 
 
 class _Search:
@@ -341,6 +436,18 @@ class StagedCMA(Optimizer):
         Setting("parametrization", str, "cube",
                 "cube = the 15 parameters' unit cube; normal-angles = the plane normal as two angles (14 dimensions)",
                 choices=("cube", "normal-angles")),
+        Setting("block_sigma", str, "none",
+                "block fits: each block's initial step (fraction of the ranges), one per block separated by ';', "
+                "none = sigma0 (e.g. \"none;0.08;none\": the second block refines from the best so far); or "
+                "none for all"),
+        Setting("limits_scale", str, "linear",
+                "the scale the material limits are searched on: linear; sqrt = their square root (near-rigid "
+                "limits get more of the search); log = the limit plus 1% of its range on a log scale",
+                choices=LIMITS_SCALES),
+        Setting("limits_start", float, None,
+                "block fits: every plan starts with the material limits at this unit-cube coordinate (0: rigid, "
+                "0.5: a quarter of rest length), held there by blocks that do not search them; none: at random",
+                low=0.0, high=1.0, optional=True),
         Setting("blocks", str, "none",
                 "fit block by block: none = all coordinates in every stage; respiration = the diaphragm's 11 "
                 "parameters on its E_RMS, then the liver's 4 on its E_RMS; or coordinates per block with the "
@@ -353,11 +460,28 @@ class StagedCMA(Optimizer):
         s = self.settings
         self._blocks = parse_blocks(s["blocks"], self.dim, self.n_objectives)
         self._ramps = self._block_ramps(s["ramps"], len(self._blocks))
+        self._block_sigma = self._block_sigmas(s["block_sigma"], len(self._blocks))
         if self._blocks and s["parametrization"] != "cube":
             raise SettingsError(f"{self.label()}: blocks {s['blocks']!r} search the unit cube's coordinates; "
                                 f"parametrization {s['parametrization']!r} cannot be combined with them (use "
                                 "parametrization=\"cube\" or blocks=\"none\")")
         self._full_chart = NormalAngles(self.bounds) if s["parametrization"] == "normal-angles" else _Cube(self.dim)
+        self._scale = None
+        for name, plain in (("limits_scale", "linear"), ("limits_start", None)):
+            if s[name] != plain:
+                from ..model.parameters import N_PARAMETERS
+
+                if self.dim != N_PARAMETERS:
+                    raise SettingsError(f"{self.label()}: {name} {s[name]!r} is for the {N_PARAMETERS} respiration "
+                                        f"parameters (their material limits); this objective has {self.dim} "
+                                        f"dimensions: leave {name} at its default")
+        if s["limits_start"] is not None and not self._blocks:
+            raise SettingsError(f"{self.label()}: limits_start {s['limits_start']!r} sets the material limits of each "
+                                "plan's start for a block fit; blocks is none: give blocks, e.g. \"respiration\", or "
+                                "leave limits_start at none")
+        if s["limits_scale"] != "linear":
+            self._scale = LimitsScale(s["limits_scale"], respiration_limits())
+            self._full_chart = _Scaled(self._full_chart, self._scale, self.dim)
         self._chart = self._full_chart
         self._popsize0 = s["population_size"]
         self._block_best: dict[int, float] = {}  # per block, the best block fitness of all plans
@@ -393,6 +517,20 @@ class StagedCMA(Optimizer):
                                 f"{n_blocks} blocks; give one per block, or one for all")
         return parts
 
+    def _block_sigmas(self, text: str, n_blocks: int) -> list[float]:
+        """Each block's initial step: the setting's ``;``-separated entries, one per block
+        (``none``: ``sigma0``), or ``sigma0`` for all."""
+        parts = [part.strip() for part in str(text).split(";")]
+        if parts == ["none"] or parts == [""]:
+            return [self.settings["sigma0"]] * max(n_blocks, 1)
+        if not n_blocks:
+            raise SettingsError(f"{self.label()}: block_sigma {text!r} gives steps per block, but blocks is none; "
+                                "give sigma0 instead")
+        if len(parts) != n_blocks:
+            raise SettingsError(f"{self.label()}: block_sigma {text!r} gives {len(parts)} step(s) for {n_blocks} "
+                                "blocks; give one per block (none: sigma0), e.g. \"none;0.08;none\"")
+        return [self.settings["sigma0"] if part == "none" else _step(part, text) for part in parts]
+
     def _stages(self, block: int | None) -> list[tuple]:
         ramps = self._ramps[0 if block is None else block]
         return [("smooth", r, block) for r in ramps] + [("own", None, block)]
@@ -407,13 +545,18 @@ class StagedCMA(Optimizer):
             self._plan.append(("polish", None, None))
         self._index = 0
         if self._blocks:  # a new random point in the first block; the others from the best so far
-            start = self.rng.random(self.dim)
+            start = self.rng.random(self.dim)  # uniform on the search's scale
+            if self._scale is not None:
+                start = self._scale.to_u(start[None, :], np.arange(self.dim))[0]
             base = start if self._own is None else self._own[0].copy()
             base[self._blocks[0].index] = start[self._blocks[0].index]
-            self._chart = _BlockChart(self._blocks[0], base)
+            if s["limits_start"] is not None:
+                base[respiration_limits()] = s["limits_start"]
+            self._chart = _BlockChart(self._blocks[0], base, self._scale)
         popsize = self._popsize(self._chart.dim)
         searches = [CMARun(self._chart.to_z(base[None, :])[0] if self._blocks and k == 0
-                           else self.rng.random(self._chart.dim), s["sigma0"], popsize=popsize, rng=self.rng)
+                           else self.rng.random(self._chart.dim), self._block_sigma[0] if self._blocks else s["sigma0"],
+                           popsize=popsize, rng=self.rng)
                     for k in range(s["starts"])]
         self._begin_stage(searches, carry=None)
 
@@ -464,7 +607,9 @@ class StagedCMA(Optimizer):
         kind, ramp, _ = self._plan[self._index]
         block = self._block
         self._told_stage = {"stage": int(self._stage_count), "stage_kind": kind, "ramp_mm": ramp,
-                            "restart": int(self._restart), "block": None if block is None else block.name}
+                            "restart": int(self._restart), "block": None if block is None else block.name,
+                            "limits_scale": self.settings["limits_scale"],
+                            "limits_start": self.settings["limits_start"]}
         searched = fitness if block is None or block.column is None else F[:, block.column]
         n = U.shape[0]
         i = int(np.argmin(fitness))
@@ -534,15 +679,15 @@ class StagedCMA(Optimizer):
         if self._plan[self._index][2] != done:  # the next block (or the polish on all coordinates)
             base = lead.best_u
             block = self._block
-            self._chart = self._full_chart if block is None else _BlockChart(block, base)
+            self._chart = self._full_chart if block is None else _BlockChart(block, base, self._scale)
             if self._kind == "polish":
                 own_z = self._chart.to_z(self._own[0][None, :])[0]
                 self._begin_stage([CMARun(own_z, s["polish_sigma"], popsize=self._popsize(self.dim), rng=self.rng)],
                                   carry=own_z)
                 return
             z = self._chart.to_z(base[None, :])[0]
-            self._begin_stage([CMARun(z, s["sigma0"], popsize=self._popsize(self._chart.dim), rng=self.rng)],
-                              carry=z)
+            sigma = self._block_sigma[self._plan[self._index][2]]
+            self._begin_stage([CMARun(z, sigma, popsize=self._popsize(self._chart.dim), rng=self.rng)], carry=z)
             return
         if self._kind == "polish":
             own_z = self._chart.to_z(self._own[0][None, :])[0]
@@ -556,13 +701,13 @@ class StagedCMA(Optimizer):
 
     def info(self) -> dict:
         """The stage the last batch ran in (index over all plans, kind, ramp, restart, the
-        block's name or None for all coordinates),
+        block's name or None for all coordinates, the limits' scale and start),
         why that stage ended with this batch (None: it goes on), and its CMA-ES's step
         size, population and axis ratio (of the search with the best fitness, when a
         plan's first stage runs several), and how many searches the batch held."""
         told = getattr(self, "_told_stage", None) or {}
         return {"stage": None, "stage_kind": None, "ramp_mm": None, "restart": None, "block": None,
-                "sigma": None, "popsize": None,
+                "limits_scale": None, "limits_start": None, "sigma": None, "popsize": None,
                 "axis_ratio": None, "searches": None, **told, "stage_end": self._last_end}
 
 
