@@ -470,5 +470,6 @@ def test_a_held_limits_block_fit_on_a_real_bundle_holds_then_searches_them(toy_b
     first = np.vstack(asked[:blocks.index("block 2")])
     assert np.allclose(first[:, limits], 0.25)
     second = np.vstack(asked[blocks.index("block 2") + 1:])
-    assert np.ptp(second[:, limits[3:]], axis=0).min() > 0.0 and res.history[blocks.index("block 2")].info["sigma"] < 0.06
+    assert np.ptp(second[:, limits[3:]], axis=0).min() > 0.0
+    assert res.history[blocks.index("block 2")].info["sigma"] < 0.06
     assert res.objectives.tolist() == pytest.approx(problem.errors(res.x).tolist(), abs=1e-12)
