@@ -430,6 +430,8 @@ def test_a_later_block_may_search_coordinates_again_from_the_best_with_its_own_s
     with pytest.raises(SettingsError, match="block_sigma: '2' in 'none;2' is not a step in \\(0, 1\\]"):
         get_optimizer("staged-cma", blocks="0-1:0", block_sigma="none;2").setup(
             [(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
+    with pytest.raises(SettingsError, match="block_sigma: 'x' in 'none;x' is not a step"):
+        get_optimizer("staged-cma", blocks="0-1:0", block_sigma="none;x").validated_settings()
     with pytest.raises(SettingsError, match="gives steps per block, but blocks is none"):
         get_optimizer("staged-cma", block_sigma="0.1").setup(
             [(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=1)

@@ -66,7 +66,8 @@ ranges, ``:k`` the objective column it is searched on (no ``:k``: the fitness); 
 blocks run in the order given; a later block may search a coordinate again (``"6-13:0;
 3-13:0;0-2,14:1"``: the diaphragm's plane, ribs and force, then its 11 together, then the
 liver's 4); the coordinates no block names form a last block, ``"rest"``, searched on
-the fitness.
+the fitness. A block starts from the best point so far with step ``sigma0``, or with its
+entry of ``block_sigma`` (``"none;0.08;none"``: the second block refines with 0.08).
 
 The material limits (both organs' compression, stretch and shear; 15 respiration
 parameters only) have two settings of their own. ``limits_scale`` is the scale they are
@@ -501,6 +502,9 @@ class StagedCMA(Optimizer):
                                 "blocks is none; give one list of ramps, e.g. \"8,2\"")
         if str(values["blocks"]).strip() not in ("", "none", "respiration"):  # the syntax; the ranges at setup
             _block_parts(str(values["blocks"]).strip())
+        for part in str(values["block_sigma"]).split(";"):  # the entries; their number at setup
+            if part.strip() not in ("", "none"):
+                _step(part.strip(), str(values["block_sigma"]))
 
     def _popsize(self, dim: int) -> int:
         """The population of a plan's first stage searching ``dim`` coordinates (IPOP)."""
