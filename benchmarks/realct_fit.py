@@ -1,7 +1,7 @@
 """Fits of real 4D CT: no motion, the best rigid translation and the fitted model, per organ.
 
     python benchmarks/realct_fit.py BUNDLE [BUNDLE ...] [--optimizer NAME] [--budget N]
-        [--seed 0] [--workers 1] [--json FILE]
+        [--set KEY=VALUE ...] [--seed 0] [--workers 1] [--json FILE]
 
 Each BUNDLE is a prepared real patient (e.g. ``respfit prepare T00 T50 T90 --ct ...``
 of the DIR-Lab corpus, T00 the reference). Every target state is fitted with the
@@ -35,12 +35,16 @@ def meets(organ: str, fitted: float, identity: float, rigid: float) -> bool:
 
 
 def main(argv=None) -> int:
+    from respfit.cli._common import parse_settings
     from respfit.fit import FitPlan, fit
+    from respfit.optimizers import DEFAULT_OPTIMIZER, get_optimizer
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bundles", nargs="+", type=Path)
     ap.add_argument("--optimizer", default=None, help="default: the default fit")
     ap.add_argument("--budget", type=int, default=None, help="default: the default plan's")
+    ap.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                    help="an optimiser setting (repeatable), as respfit fit --set takes it")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--json", type=Path, help="also write the rows to this file")
@@ -48,7 +52,10 @@ def main(argv=None) -> int:
 
     rows, out = [], Path(tempfile.mkdtemp(prefix="respfit-realct-fit-"))
     for bundle in args.bundles:
-        kw = {"optimizer": args.optimizer} if args.optimizer else {}
+        kw = {}
+        if args.optimizer or args.settings:
+            name = args.optimizer or DEFAULT_OPTIMIZER
+            kw["optimizer"] = get_optimizer(name, **parse_settings(name, args.settings))
         plan = FitPlan(seed=args.seed) if args.budget is None else FitPlan(seed=args.seed, budget=args.budget)
         start = time.perf_counter()
         with PeakMemory() as peak:

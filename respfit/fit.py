@@ -22,6 +22,7 @@ rules (docs/method.md section 7) come from :mod:`respfit.fairness` through the p
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import os
@@ -140,7 +141,8 @@ def _capabilities(cls) -> dict:
 @dataclass(frozen=True)
 class FitPlan:
     """Which runs a fit makes: ``states`` (None: every non-reference state), ``runs``
-    per state (run r uses seed ``seed + r``), ``budget`` evaluations per run, and
+    per state (run r uses seed ``seed + r``), ``budget`` evaluations per run (None: the
+    optimiser's ``default_budget``, else :data:`DEFAULT_BUDGET`), and
     ``fair_reference``: an adaptive optimiser's result file, whose runs give each state
     the comparison's weights and, for an optimiser that declares
     ``equal_evaluations``, its budget (:func:`respfit.fairness.fair_terms`)."""
@@ -148,7 +150,7 @@ class FitPlan:
     states: tuple[str, ...] | None = None
     runs: int = 1
     seed: int = 0
-    budget: int = DEFAULT_BUDGET
+    budget: int | None = None
     fair_reference: str | None = None
 
     def __post_init__(self):
@@ -162,7 +164,8 @@ class FitPlan:
         object.__setattr__(self, "states", states)
         object.__setattr__(self, "runs", whole_number("--runs", self.runs))
         object.__setattr__(self, "seed", whole_number("--seed", self.seed, low=0))
-        object.__setattr__(self, "budget", whole_number("--budget", self.budget, meaning="evaluations per run"))
+        if self.budget is not None:
+            object.__setattr__(self, "budget", whole_number("--budget", self.budget, meaning="evaluations per run"))
         if self.fair_reference is not None:
             object.__setattr__(self, "fair_reference", str(Path(self.fair_reference).resolve()))
 
@@ -261,6 +264,8 @@ def fit(bundle: str | os.PathLike, *, output: str | os.PathLike, problem: Proble
     if problem.weights is not None and plan.fair_reference is not None:
         raise InputError("weights and fair_reference: give one (fair_reference takes the weights from a result)")
     name, opt_cls, settings = _optimizer_choice(optimizer)
+    if plan.budget is None:  # the optimiser's own default, else the source's
+        plan = dataclasses.replace(plan, budget=opt_cls.default_budget or DEFAULT_BUDGET)
     full_settings = get_optimizer(name, **settings).validated_settings()  # checked before any work
     patient = load_patient(bundle)
     states = _states(patient, plan.states)

@@ -29,8 +29,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--state", default=None, metavar="NAME|all",
                    help="target state, or 'all' (default: every non-reference state)")
     p.add_argument("--budget", type=int, default=None, metavar="N",
-                   help="evaluations per run (default 20000; with --weights-from and random-search: "
-                        "the evaluations the adaptive-ea result used)")
+                   help="evaluations per run (default: the optimiser's own, 'respfit optimizers NAME' says it, "
+                        "else 20000; with --weights-from and random-search: the evaluations the adaptive-ea "
+                        "result used)")
     p.add_argument("--seed", type=int, default=None, metavar="S", help="seed of run 1; run r uses S + r - 1 (default 0)")
     p.add_argument("--runs", type=int, default=None, metavar="R", help="repeats per state (default 1)")
     p.add_argument("--workers", type=int, default=None, metavar="W",
@@ -123,7 +124,7 @@ def _resume(args, output: Path, workers: int) -> dict:
 
 
 def _fit(args, output: Path, workers: int) -> dict:
-    from ..fit import DEFAULT_BUDGET, FitPlan, fit
+    from ..fit import FitPlan, fit
     from ..optimizers import get_optimizer
 
     problem = problem_options(args)
@@ -133,6 +134,6 @@ def _fit(args, output: Path, workers: int) -> dict:
     states = None if args.state in (None, "all") else (patient.check_target_state(args.state),)
     _check_csv(args, output, [patient.path] + ([args.weights_from] if args.weights_from else []))
     plan = FitPlan(states=states, runs=1 if args.runs is None else args.runs, seed=0 if args.seed is None else args.seed,
-                   budget=DEFAULT_BUDGET if args.budget is None else args.budget, fair_reference=args.weights_from)
+                   budget=args.budget, fair_reference=args.weights_from)
     return fit(patient.path, output=output, problem=problem, optimizer=get_optimizer(optimizer, **settings), plan=plan,
                if_exists="resume" if args.resume else "replace" if args.force else "fail", workers=workers)

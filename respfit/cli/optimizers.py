@@ -49,6 +49,8 @@ def _detail(info) -> str:
         text = info.default_fitness
         out.append(f"fitness by default: {text['fitness']}")
         out.append(f"in the fair comparison: {text['comparison']}; evaluations: {text['evaluations']}")
+        if info.cls.default_budget is not None:
+            out.append(f"evaluations per run by default: {info.cls.default_budget:,} (respfit fit without --budget)")
         if info.settings:
             rows = [[s.name, s.type.__name__, repr(s.default), s.range_text(), s.meaning] for s in info.settings]
             out += ["", _table(rows, ["setting", "type", "default", "allowed", "meaning"])]

@@ -326,6 +326,9 @@ class Optimizer:
       ``adaptive_fitness`` is True (the optimiser then gets the adaptive weighting).
       ``equal_evaluations``: it gets the evaluation count the reference adaptive
       run used rather than the full budget (random search).
+    - ``default_budget``: the evaluations per run of a fit that gives no budget
+      (None: the source's 20,000, :data:`respfit.fit.DEFAULT_BUDGET`); an optimiser
+      with a stopping rule of its own may declare fewer.
 
     The constructor only stores the settings; :meth:`setup` validates them once
     against the table (and :meth:`_check_settings` for relations between them).
@@ -342,6 +345,7 @@ class Optimizer:
     adaptive_fitness: ClassVar[bool] = False
     fair_fitness: ClassVar[str] = "evolved"
     equal_evaluations: ClassVar[bool] = False
+    default_budget: ClassVar[int | None] = None
 
     def __init__(self, **settings):
         self._given = dict(settings)
