@@ -50,7 +50,7 @@ def test_ramps_are_read_widest_first_and_bad_ones_are_errors():
 def test_stages_run_in_order_on_their_model_settings_and_the_best_is_from_the_own_model():
     log = []
     obj = ModelObjective(log=log)
-    res = run(get_optimizer("staged-cma", ramps="8,2", stall_generations=3, stage_budget=0.1, restarts=0),
+    res = run(get_optimizer("staged-cma", ramps="8,2", stall_generations=3, stage_budget=0.1, restarts=0, polish_sigma=None),
               obj, budget=3000, seed=1)
     kinds = [k for k, _, _ in log]
     first_hard = kinds.index("hard")
@@ -69,7 +69,7 @@ def test_stages_run_in_order_on_their_model_settings_and_the_best_is_from_the_ow
 def test_a_stage_summary_says_what_ran_stage_by_stage():
     from respfit.results import history_entry
 
-    res = run(get_optimizer("staged-cma", ramps="4", stall_generations=3, restarts=1), ModelObjective(),
+    res = run(get_optimizer("staged-cma", ramps="4", stall_generations=3, restarts=1, polish_sigma=None), ModelObjective(),
               budget=4000, seed=2)
     summary = stage_summary([history_entry(r, ("a", "b")) for r in res.history])
     assert [(s["kind"], s["ramp_mm"], s["restart"]) for s in summary][:4] == [
@@ -156,7 +156,7 @@ def test_normal_angles_map_to_unit_normals_and_back():
 
 def test_normal_angles_search_14_dimensions_and_ask_for_15():
     obj = FunctionObjective(lambda X: ((X - 0.25) ** 2).sum(axis=1), [(-1, 1)] * 15, vectorized=True)
-    opt = get_optimizer("staged-cma", ramps="none", parametrization="normal-angles")
+    opt = get_optimizer("staged-cma", ramps="none", parametrization="normal-angles", population_size=None)
     res = run(opt, obj, budget=600, seed=0)
     assert res.x.shape == (15,) and res.history[0].info["popsize"] == 4 + int(3 * np.log(14))
 
@@ -208,6 +208,10 @@ def test_blocks_are_read_from_the_setting_and_bad_ones_are_errors():
 
     dia, liv = parse_blocks("respiration", 15, 2)
     assert (dia.name, dia.column, liv.name, liv.column) == ("diaphragm", 0, "liver", 1)
+    # the default, auto: the respiration split on the respiration problem's shape, none elsewhere
+    assert [(b.name, b.index.tolist(), b.column) for b in parse_blocks("auto", 15, 2)] == \
+        [(b.name, b.index.tolist(), b.column) for b in (dia, liv)]
+    assert parse_blocks("auto", 4, 2) == [] and parse_blocks("auto", 15, 1) == []
     assert sorted(NAMES[i] for i in liv.index) == sorted(["liver_compression", "liver_stretch", "liver_shear",
                                                           "d_diaph"])
     assert INDEX["d_ribs"] in dia.index and len(dia.index) == 11
@@ -228,7 +232,7 @@ def test_blocks_are_read_from_the_setting_and_bad_ones_are_errors():
     with pytest.raises(SettingsError, match="not a list of coordinates"):
         get_optimizer("staged-cma", blocks="0-x").validated_settings()
     with pytest.raises(SettingsError, match="gives ramps per block"):
-        get_optimizer("staged-cma", ramps="8;none").validated_settings()
+        get_optimizer("staged-cma", blocks="none", ramps="8;none").validated_settings()
     with pytest.raises(SettingsError, match="gives 3 lists of ramps for 2 blocks"):
         get_optimizer("staged-cma", blocks="0-1:0", ramps="8;4;none").setup(
             [(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
@@ -246,7 +250,7 @@ def test_each_block_moves_only_its_coordinates_on_its_column_and_the_info_names_
 
     obj = FunctionObjective(errors, [(-1, 1)] * 4, n_objectives=2, scalarization=WeightedSum([0.5, 0.5]),
                             vectorized=True)
-    res = run(get_optimizer("staged-cma", blocks="0-1:0;2-3:1", ramps="none", restarts=0), obj, budget=3000, seed=0)
+    res = run(get_optimizer("staged-cma", blocks="0-1:0;2-3:1", ramps="none", restarts=0, polish_sigma=None), obj, budget=3000, seed=0)
     blocks = [r.info["block"] for r in res.history]
     first_b = blocks.index("block 2")
     assert set(blocks[:first_b]) == {"block 1"} and set(blocks[first_b:]) == {"block 2"}
@@ -282,7 +286,7 @@ def test_a_block_fit_with_smooth_stages_and_a_polish_is_reproducible_and_resumes
     order = list(dict.fromkeys(kinds))
     assert order[:5] == [("smooth", "block 1"), ("own", "block 1"), ("smooth", "rest"), ("own", "rest"),
                          ("polish", None)]
-    per_block = run(get_optimizer("staged-cma", blocks="0-1:0", ramps="8,2;none", stall_generations=4, restarts=0),
+    per_block = run(get_optimizer("staged-cma", blocks="0-1:0", ramps="8,2;none", stall_generations=4, restarts=0, polish_sigma=None),
                     ModelObjective(), budget=3000, seed=7)
     ran = [(r.info["stage_kind"], r.info["ramp_mm"], r.info["block"]) for r in per_block.history]
     assert list(dict.fromkeys(ran)) == [("smooth", 8.0, "block 1"), ("smooth", 2.0, "block 1"),

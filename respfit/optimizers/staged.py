@@ -147,11 +147,16 @@ def _block_parts(text: str) -> list[tuple[str, list[int], int | None]]:
 def parse_blocks(text: str, dim: int, n_objectives: int) -> list[Block]:
     """The blocks of the setting ``blocks`` for ``dim`` coordinates and ``n_objectives``
     columns: ``"none"`` -> ``[]`` (no blocks: every stage searches all coordinates);
+    ``"auto"``: ``"respiration"`` for 15 coordinates and 2 columns, else ``"none"``;
     ``"respiration"`` -> :func:`respiration_blocks` (15 coordinates, 2 columns);
     ``"0-2,14:1;3-13:0"`` -> blocks in that order, then a block ``"rest"`` of the
     coordinates none names (module docstring). SettingsError for a coordinate out of
     range or repeated, a column out of range, or a block of fewer than 2 coordinates."""
     text = str(text).strip()
+    if text == "auto":  # the respiration split where the objective is the respiration problem
+        from ..model.parameters import N_PARAMETERS
+
+        text = "respiration" if (dim, n_objectives) == (N_PARAMETERS, 2) else "none"
     if text in ("", "none"):
         return []
     if text == "respiration":
@@ -306,12 +311,14 @@ class StagedCMA(Optimizer):
     adaptive_fitness = False
     fair_fitness = "evolved"
     equal_evaluations = False
+    #: the budget the recovery measurements chose it at (docs/method.md section 8)
+    default_budget = 6000
     settings_table = (
-        Setting("population_size", int, None,
+        Setting("population_size", int, 22,
                 "lambda of the first plan; none: pycma's 4 + 3 ln(d) (12 for 15 dimensions)", low=2, optional=True),
         Setting("sigma0", float, 0.25, "initial step size of each plan, as a fraction of each parameter's range",
                 low=0.0, high=1.0, low_open=True),
-        Setting("ramps", str, "8,2",
+        Setting("ramps", str, "8,2;none",
                 "smooth stages' ramp widths (mm), widest first, before the problem's own model; none: no smooth "
                 "stage; with blocks, one list per block separated by ';' (e.g. \"8,2;none\") or one for all"),
         Setting("stage_budget", float, 0.25,
@@ -319,7 +326,7 @@ class StagedCMA(Optimizer):
         Setting("stage_shrink", float, 4.0,
                 "a smooth stage ends once pycma's step size has shrunk by this factor since the stage began",
                 low=1.0, low_open=True),
-        Setting("stall_generations", int, 20,
+        Setting("stall_generations", int, 10,
                 "a stage ends when neither its best nor its generations' median fitness improved by more than "
                 "stall_tol in this many generations", low=1),
         Setting("stall_tol", float, 0.005, "improvement that counts against stalling (fitness units: mm of E_RMS)",
@@ -330,7 +337,7 @@ class StagedCMA(Optimizer):
                 choices=("state", "restart")),
         Setting("carry_sigma", float, 0.05, "carry=restart: the new stage's step size (fraction of the ranges)",
                 low=0.0, high=1.0, low_open=True),
-        Setting("polish_sigma", float, None,
+        Setting("polish_sigma", float, 0.05,
                 "after the own stage, a CMA-ES of this step from the best point on the own model; none: no polish",
                 low=0.0, high=1.0, low_open=True, optional=True),
         Setting("starts", int, 1,
@@ -341,17 +348,19 @@ class StagedCMA(Optimizer):
         Setting("parametrization", str, "cube",
                 "cube = the 15 parameters' unit cube; normal-angles = the plane normal as two angles (14 dimensions)",
                 choices=("cube", "normal-angles")),
-        Setting("blocks", str, "none",
+        Setting("blocks", str, "auto",
                 "fit block by block: none = all coordinates in every stage; respiration = the diaphragm's 11 "
-                "parameters on its E_RMS, then the liver's 4 on its E_RMS; or coordinates per block with the "
-                "objective column, e.g. \"0-2,14:1;3-13:0\""),
+                "parameters on its E_RMS, then the liver's 4 on its E_RMS; auto = respiration for the 15 "
+                "parameters and two organs, else none; or coordinates per block with the objective column, "
+                "e.g. \"0-2,14:1;3-13:0\""),
     )
 
     # -- life cycle -------------------------------------------------------------
 
     def _setup(self) -> None:
         s = self.settings
-        self._blocks = parse_blocks(s["blocks"], self.dim, self.n_objectives)
+        blocks = "none" if s["blocks"] == "auto" and s["parametrization"] != "cube" else s["blocks"]
+        self._blocks = parse_blocks(blocks, self.dim, self.n_objectives)
         self._ramps = self._block_ramps(s["ramps"], len(self._blocks))
         if self._blocks and s["parametrization"] != "cube":
             raise SettingsError(f"{self.label()}: blocks {s['blocks']!r} search the unit cube's coordinates; "
@@ -372,10 +381,10 @@ class StagedCMA(Optimizer):
         parts = str(values["ramps"]).split(";")
         for part in parts:
             parse_ramps(part)
-        if len(parts) > 1 and str(values["blocks"]).strip() in ("", "none"):
+        if len(parts) > 1 and str(values["blocks"]).strip() in ("", "none"):  # auto may resolve to blocks
             raise SettingsError(f"{self.label()}: ramps {values['ramps']!r} gives ramps per block (\";\"), but "
                                 "blocks is none; give one list of ramps, e.g. \"8,2\"")
-        if str(values["blocks"]).strip() not in ("", "none", "respiration"):  # the syntax; the ranges at setup
+        if str(values["blocks"]).strip() not in ("", "none", "respiration", "auto"):  # the syntax; the ranges at setup
             _block_parts(str(values["blocks"]).strip())
 
     def _popsize(self, dim: int) -> int:
@@ -386,8 +395,8 @@ class StagedCMA(Optimizer):
         """The smooth stages' ramps of each block (one list for a fit without blocks): the
         setting's ``;``-separated lists, one per block, or one list for every block."""
         parts = [parse_ramps(part) for part in str(text).split(";")]
-        if len(parts) == 1:
-            return parts * max(n_blocks, 1)
+        if len(parts) == 1 or n_blocks == 0:  # blocks="auto" on another objective: the first list
+            return parts[:1] * max(n_blocks, 1)
         if len(parts) != n_blocks:
             raise SettingsError(f"{self.label()}: ramps {text!r} gives {len(parts)} lists of ramps for "
                                 f"{n_blocks} blocks; give one per block, or one for all")
