@@ -161,9 +161,10 @@ def evaluator_for(workers: int | None):
 # -- the worker side ----------------------------------------------------------------
 
 #: Problems built in this process, by spec key (a worker serves one problem at a time;
-#: two are kept so alternating problems do not rebuild each time).
+#: four are kept so that a staged fit's stages, each the problem with other model
+#: settings, and alternating problems do not rebuild each time).
 _PROBLEMS: dict = {}
-_KEEP = 2
+_KEEP = 4
 
 
 def _pool_worker_init() -> None:

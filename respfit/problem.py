@@ -336,7 +336,6 @@ class RespirationProblem:
         "smooth", "ramp_mm": 4.0}``) merged over its own: the same patient, targets,
         metrics, scalarisation and evaluator, the model's patient-only geometry shared
         (a staged fit's stages, :mod:`respfit.optimizers.staged`)."""
-        import copy
         import dataclasses
 
         from .model.respiration import ModelSettings
@@ -345,8 +344,7 @@ class RespirationProblem:
         variant = object.__new__(type(self))  # not copy.copy: a problem refuses to pickle
         variant.__dict__.update(self.__dict__)
         variant.options = options
-        variant.model = copy.copy(self.model)
-        variant.model.settings = ModelSettings.from_mapping(options.model_settings)
+        variant.model = self.model.with_settings(ModelSettings.from_mapping(options.model_settings))
         variant.spec = dataclasses.replace(self.spec, options=options)
         variant.evaluations = 0
         return variant
@@ -388,6 +386,9 @@ class _Core:
     fields_of_view: dict
     metrics: dict
     rigid: dict | None = None
+    #: the key of everything but the model's settings: cores that share it share all
+    #: but the model's settings (a staged fit's stages)
+    geometry_key: str = ""
 
 
 #: Problems' cores built in this process, newest last: a study's worker runs many fits
@@ -403,14 +404,25 @@ def _core(patient, state: str, options: ProblemOptions) -> _Core:
     from .model.parameters import DEFAULT_SPACE, ParameterSpace
     from .model.respiration import RespirationModel
 
+    from .model.respiration import ModelSettings
+
     shaping = {k: v for k, v in options.to_dict().items() if k not in ("alpha", "adaptive_rule", "weights")}
-    key = json.dumps([str(patient.path.resolve()), patient.manifest_sha256, state, shaping,
-                      f"{RespirationModel.__module__}.{RespirationModel.__qualname__}:{id(RespirationModel)}"],
-                     sort_keys=True)
+    where = [str(patient.path.resolve()), patient.manifest_sha256, state,
+             f"{RespirationModel.__module__}.{RespirationModel.__qualname__}:{id(RespirationModel)}"]
+    key = json.dumps(where + [shaping], sort_keys=True)
+    geometry_key = json.dumps(where + [{k: v for k, v in shaping.items() if k != "model_settings"}], sort_keys=True)
     with _CORES_LOCK:
         core = _CORES.get(key)
         if core is not None:
             _CORES.move_to_end(key)
+            return core
+        sibling = next((c for c in reversed(_CORES.values()) if c.geometry_key == geometry_key), None)
+        if sibling is not None:  # only the model's settings differ: share the rest
+            model = sibling.model.with_settings(ModelSettings.from_mapping(options.model_settings))
+            core = _CORES[key] = _Core(sibling.space, model, sibling.targets, sibling.fields_of_view,
+                                       sibling.metrics, sibling.rigid, geometry_key)
+            while len(_CORES) > KEEP_CORES:
+                _CORES.popitem(last=False)
             return core
         space = ParameterSpace(options.ranges) if options.ranges else DEFAULT_SPACE
         model = RespirationModel.from_patient(patient, space=space, **options.model_settings)
@@ -419,7 +431,7 @@ def _core(patient, state: str, options: ProblemOptions) -> _Core:
         kw = {} if options.metric_rule is None else {"rule": options.metric_rule}
         metrics = {o: SurfaceMetric(model.surfaces[o].faces, targets[o], field_of_view=fields[o], **kw)
                    for o in model.organs}
-        core = _CORES[key] = _Core(space, model, targets, fields, metrics)
+        core = _CORES[key] = _Core(space, model, targets, fields, metrics, geometry_key=geometry_key)
         while len(_CORES) > KEEP_CORES:
             _CORES.popitem(last=False)
         return core

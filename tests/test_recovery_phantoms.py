@@ -102,3 +102,11 @@ def test_a_problem_with_other_model_settings_is_the_problem_built_with_them(toy_
     back = variant.with_model_settings({"membership": "hard"})
     assert np.array_equal(back.evaluate(x), hard.evaluate(x))
     json.dumps(variant.spec.to_dict())
+    # built from its spec (as a worker process does), the variant shares the hard
+    # problem's targets, metrics and model geometry instead of rebuilding them
+    from respfit.problem import build_problem
+
+    rebuilt = build_problem(variant.spec)
+    assert np.array_equal(rebuilt.evaluate(x), variant.evaluate(x))
+    assert rebuilt.metrics is hard.metrics and rebuilt.model.graphs is hard.model.graphs
+    assert rebuilt.model.settings.membership == "smooth" and hard.model.settings.membership == "hard"

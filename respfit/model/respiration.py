@@ -53,6 +53,7 @@ Frames and units: world (LPS) millimetres throughout.
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 
@@ -311,6 +312,16 @@ class RespirationModel:
         )
 
     # -- one simulation ----------------------------------------------------------
+
+    def with_settings(self, settings: ModelSettings) -> "RespirationModel":
+        """This model with other :class:`ModelSettings`: the settings are read per
+        simulation only, so the patient's geometry (meshes, link graphs, embeddings,
+        distances to the ribs and the diaphragm) is shared, not rebuilt."""
+        if not isinstance(settings, ModelSettings):
+            raise InputError(f"settings: expected a ModelSettings, got {type(settings).__name__}")
+        variant = copy.copy(self)
+        variant.settings = settings
+        return variant
 
     def _membership(self, p):
         """Hard weights and targets of both organs' nodes for parameters ``p`` (15,)."""
