@@ -18,7 +18,7 @@ from respfit.checkpoints import checkpoint_dir
 from respfit.cli._common import parse_settings
 from respfit.fairness import fair_terms, reference_runs
 from respfit.fit import FitPlan, fit, resume_fit
-from respfit.optimizers import get_optimizer, get_optimizer_class
+from respfit.optimizers import DEFAULT_OPTIMIZER, get_optimizer, get_optimizer_class
 from respfit.problem import ProblemOptions
 from respfit.results import load_result
 
@@ -151,15 +151,19 @@ def test_a_fit_worse_than_no_motion_is_flagged(toy_bundle, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_killed_process_resumes_to_the_same_result(toy_bundle, tmp_path):
+@pytest.mark.parametrize("optimizer", ["adaptive-ea", None])  # None: the default fit
+def test_killed_process_resumes_to_the_same_result(toy_bundle, tmp_path, optimizer):
     """A real SIGKILL in the middle of a fit, then --resume. The budget is large enough
     (about 125 generations, several seconds) that the kill lands mid-run."""
     budget = 2000
-    full = fit(toy_bundle.path, output=tmp_path / "full.json", optimizer=get_optimizer("adaptive-ea", **SMALL),
+    chosen = get_optimizer("adaptive-ea", **SMALL) if optimizer else DEFAULT_OPTIMIZER
+    full = fit(toy_bundle.path, output=tmp_path / "full.json", optimizer=chosen,
                plan=FitPlan(budget=budget, seed=3), workers=1)
     out = tmp_path / "killed.json"
     args = [sys.executable, "-m", "respfit", "fit", str(toy_bundle.path), "--budget", str(budget), "--seed", "3",
-            "--set", "population_size=16", "--workers", "1", "-o", str(out)]
+            "--workers", "1", "-o", str(out)]
+    if optimizer:
+        args += ["--optimizer", optimizer, "--set", "population_size=16"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpt = checkpoint_dir(out) / "exhale-run00.pkl"
     deadline = time.time() + 120
