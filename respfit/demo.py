@@ -1,5 +1,5 @@
 """``respfit demo``: the whole pipeline on a built-in patient, in about 15 s (the first
-run on a machine compiles the model's kernels first, about 25 s more; benchmarks/demo.py).
+run on a machine compiles the model's kernels first, about 15 s more; benchmarks/demo.py).
 
 A scaled-down phantom breath-hold pair (case A's anatomy on a coarser grid) is
 written, prepared into a bundle, fitted with the default fit (staged CMA-ES) on a small budget, and

@@ -8,12 +8,12 @@ import argparse
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "demo",
-        help="the whole pipeline on a built-in phantom patient (about 15 s; the first run about 40 s)",
+        help="the whole pipeline on a built-in phantom patient (about 15 s; the first run about 30 s)",
         description=(
             "Make a scaled-down phantom breath-hold pair, prepare it, fit it with the default fit on a small "
             "budget, and show the result (summary, convergence plot, error maps), all in one folder. "
             "About 15 s on two cores; the first run on a machine also compiles the model's kernels "
-            "(about 25 s, once: they are cached in the user's cache folder, ~/.cache/respfit/numba, "
+            "(about 15 s, once: they are cached in the user's cache folder, ~/.cache/respfit/numba, "
             "or $NUMBA_CACHE_DIR). Other busy processes make it longer."
         ),
     )
