@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..optimizers.registry import DEFAULT_OPTIMIZER
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
@@ -97,5 +99,6 @@ def run(args) -> int:
         print("\ncapabilities: batch (asks for many candidates at once), det (result does not\n"
               "depend on the seed), adaptive (given the adaptive weighting; otherwise the plain\n"
               "weighted sum), multi (searches the raw objectives, reports a compromise).\n"
-              "`respfit optimizers NAME` shows one in full; -v lists every summary and setting.")
+              f"`respfit fit` without --optimizer runs {DEFAULT_OPTIMIZER}. `respfit optimizers NAME`\n"
+              "shows one in full; -v lists every summary and setting.")
     return 0 if all(i.status == "ok" for i in infos) or not args.name else 1

@@ -165,7 +165,7 @@ def _block_parts(text: str) -> list[tuple[str, list[int], int | None]]:
             col = int(column) if column.strip() else None
         except ValueError:
             raise SettingsError(f"blocks: {part.strip()!r} in {text!r} is not a list of coordinates with an optional "
-                                "\":column\"; e.g. \"0-2,14:1;3-13:0\", \"respiration\" or \"none\"") from None
+                                "\":column\"; e.g. \"0-2,14:1;3-13:0\", \"auto\", \"respiration\" or \"none\"") from None
         out.append((part, index, col))
     return out
 
