@@ -402,9 +402,7 @@ def _core(patient, state: str, options: ProblemOptions) -> _Core:
     """The core of (patient, state, options), built once per process and kept (the
     :data:`KEEP_CORES` newest); the weighting options do not change it."""
     from .model.parameters import DEFAULT_SPACE, ParameterSpace
-    from .model.respiration import RespirationModel
-
-    from .model.respiration import ModelSettings
+    from .model.respiration import ModelSettings, RespirationModel
 
     shaping = {k: v for k, v in options.to_dict().items() if k not in ("alpha", "adaptive_rule", "weights")}
     where = [str(patient.path.resolve()), patient.manifest_sha256, state,
@@ -419,11 +417,8 @@ def _core(patient, state: str, options: ProblemOptions) -> _Core:
         sibling = next((c for c in reversed(_CORES.values()) if c.geometry_key == geometry_key), None)
         if sibling is not None:  # only the model's settings differ: share the rest
             model = sibling.model.with_settings(ModelSettings.from_mapping(options.model_settings))
-            core = _CORES[key] = _Core(sibling.space, model, sibling.targets, sibling.fields_of_view,
-                                       sibling.metrics, sibling.rigid, geometry_key)
-            while len(_CORES) > KEEP_CORES:
-                _CORES.popitem(last=False)
-            return core
+            return _keep(key, _Core(sibling.space, model, sibling.targets, sibling.fields_of_view,
+                                    sibling.metrics, sibling.rigid, geometry_key))
         space = ParameterSpace(options.ranges) if options.ranges else DEFAULT_SPACE
         model = RespirationModel.from_patient(patient, space=space, **options.model_settings)
         targets = {o: patient.surface(state, o) for o in model.organs}
@@ -431,10 +426,15 @@ def _core(patient, state: str, options: ProblemOptions) -> _Core:
         kw = {} if options.metric_rule is None else {"rule": options.metric_rule}
         metrics = {o: SurfaceMetric(model.surfaces[o].faces, targets[o], field_of_view=fields[o], **kw)
                    for o in model.organs}
-        core = _CORES[key] = _Core(space, model, targets, fields, metrics, geometry_key=geometry_key)
-        while len(_CORES) > KEEP_CORES:
-            _CORES.popitem(last=False)
-        return core
+        return _keep(key, _Core(space, model, targets, fields, metrics, geometry_key=geometry_key))
+
+
+def _keep(key: str, core: _Core) -> _Core:
+    """Cache ``core`` under ``key`` (the caller holds the lock), the oldest dropped."""
+    _CORES[key] = core
+    while len(_CORES) > KEEP_CORES:
+        _CORES.popitem(last=False)
+    return core
 
 
 def build_problem(spec: ProblemSpec | dict, *, evaluator=None, verify_hashes: bool = False,
