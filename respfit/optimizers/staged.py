@@ -179,16 +179,14 @@ def parse_blocks(text: str, dim: int, n_objectives: int) -> list[Block]:
     coordinates none names (module docstring); a coordinate may be in several blocks.
     SettingsError for a coordinate out of range, a column out of range, or a block of
     fewer than 2 coordinates."""
+    from ..model.parameters import N_PARAMETERS
+
     text = str(text).strip()
     if text == "auto":  # the respiration split where the objective is the respiration problem
-        from ..model.parameters import N_PARAMETERS
-
         text = "respiration" if (dim, n_objectives) == (N_PARAMETERS, 2) else "none"
     if text in ("", "none"):
         return []
     if text == "respiration":
-        from ..model.parameters import N_PARAMETERS
-
         if dim != N_PARAMETERS or n_objectives != 2:
             raise SettingsError(f"blocks 'respiration' is for the {N_PARAMETERS} respiration parameters and the two "
                                 f"organs' E_RMS; this objective has {dim} dimensions and {n_objectives} objective(s); "
@@ -519,30 +517,31 @@ class StagedCMA(Optimizer):
         """The population of a plan's first stage searching ``dim`` coordinates (IPOP)."""
         return int(round((self._popsize0 or default_population(dim)) * self.settings["incpopsize"] ** self._restart))
 
-    def _block_ramps(self, text: str, n_blocks: int) -> list[tuple[float, ...]]:
-        """The smooth stages' ramps of each block (one list for a fit without blocks): the
-        setting's ``;``-separated lists, one per block, or one list for every block."""
-        parts = [parse_ramps(part) for part in str(text).split(";")]
-        if len(parts) == 1 or n_blocks == 0:  # blocks="auto" on another objective: the first list
+    def _per_block(self, name: str, text: str, n_blocks: int, parse, what: str, hint: str) -> list:
+        """The ``;``-separated entries of setting ``name``, each parsed, one per block: one
+        entry serves every block (and a fit without blocks, which takes the first entry
+        when ``blocks = "auto"`` found none). SettingsError when the count differs."""
+        parts = [parse(part.strip()) for part in str(text).split(";")]
+        if len(parts) == 1 or n_blocks == 0:
             return parts[:1] * max(n_blocks, 1)
         if len(parts) != n_blocks:
-            raise SettingsError(f"{self.label()}: ramps {text!r} gives {len(parts)} lists of ramps for "
-                                f"{n_blocks} blocks; give one per block, or one for all")
+            raise SettingsError(f"{self.label()}: {name} {text!r} gives {len(parts)} {what} for {n_blocks} blocks; "
+                                f"{hint}")
         return parts
 
+    def _block_ramps(self, text: str, n_blocks: int) -> list[tuple[float, ...]]:
+        """The smooth stages' ramps of each block (one list for a fit without blocks)."""
+        return self._per_block("ramps", text, n_blocks, parse_ramps, "lists of ramps", "give one per block, or one for all")
+
     def _block_sigmas(self, text: str, n_blocks: int) -> list[float]:
-        """Each block's initial step: the setting's ``;``-separated entries, one per block
-        (``none``: ``sigma0``), or ``sigma0`` for all."""
-        parts = [part.strip() for part in str(text).split(";")]
-        if parts == ["none"] or parts == [""]:
-            return [self.settings["sigma0"]] * max(n_blocks, 1)
-        if not n_blocks:
+        """Each block's initial step (``none``: ``sigma0``)."""
+        if not n_blocks and str(text).strip() not in ("", "none"):
             raise SettingsError(f"{self.label()}: block_sigma {text!r} gives steps per block, but blocks is none; "
                                 "give sigma0 instead")
-        if len(parts) != n_blocks:
-            raise SettingsError(f"{self.label()}: block_sigma {text!r} gives {len(parts)} step(s) for {n_blocks} "
-                                "blocks; give one per block (none: sigma0), e.g. \"none;0.08;none\"")
-        return [self.settings["sigma0"] if part == "none" else _step(part, text) for part in parts]
+        steps = self._per_block("block_sigma", text, n_blocks,
+                                lambda part: None if part in ("", "none") else _step(part, text), "step(s)",
+                                "give one per block (none: sigma0), e.g. \"none;0.08;none\"")
+        return [self.settings["sigma0"] if step is None else step for step in steps]
 
     def _stages(self, block: int | None) -> list[tuple]:
         ramps = self._ramps[0 if block is None else block]
