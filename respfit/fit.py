@@ -270,6 +270,7 @@ def fit(bundle: str | os.PathLike, *, output: str | os.PathLike, problem: Proble
     patient = load_patient(bundle)
     states = _states(patient, plan.states)
     terms = _problem_terms(opt_cls, problem, states, plan)
+    _check_setup(name, settings, problem, terms)  # settings that need the problem's shape, before anything is written
     header = {  # the bundle as given (so a resumed fit records the same problem) and where it is
         "bundle": str(patient.path), "bundle_path": str(patient.path.resolve()),
         "bundle_manifest_sha256": patient.manifest_sha256,
@@ -283,6 +284,27 @@ def fit(bundle: str | os.PathLike, *, output: str | os.PathLike, problem: Proble
                            if_exists=if_exists, workers=workers, evaluator=evaluator, progress=progress)
     finally:
         lock.release()
+
+
+def _check_setup(name: str, settings: dict, problem, terms: dict) -> None:
+    """Set the optimiser up once on each state's problem shape (parameter bounds, the
+    organs' objectives, the state's scalarisation) without evaluating anything, so that
+    settings valid only for some shapes (a staged fit's blocks) are refused before a
+    result or checkpoint is written."""
+    import numpy as np
+
+    from .model import respiration
+    from .model.parameters import DEFAULT_SPACE, ParameterSpace
+    from .optimizers import get_optimizer
+    from .optimizers.scalarization import make_scalarization
+
+    space = ParameterSpace(problem.ranges) if problem.ranges else DEFAULT_SPACE
+    organs = respiration.RespirationModel.organs  # the objective columns, as _problem_terms reads them
+    for term in terms.values():
+        get_optimizer(name, **settings).setup(np.asarray(space.bounds, dtype=np.float64), rng=np.random.default_rng(0),
+                                              n_objectives=len(organs),
+                                              scalarization=make_scalarization(term["scalarization"], organs),
+                                              budget=term["budget"])
 
 
 def _fit_states(patient, states, terms, header, *, output, problem, name, settings, full_settings, opt_cls, plan,

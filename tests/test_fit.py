@@ -410,3 +410,11 @@ def test_a_third_objective_needs_no_change_above_the_model(toy_bundle, tmp_path,
     assert set(result["summary"]["exhale"]["organs"]) == {"diaphragm", "liver", "ribs"}
     assert "ribs_rms_mm" in csv_rows(result).splitlines()[0]
     assert run["best"]["ribs"]["rms_mm"] == pytest.approx(run["identity"]["ribs"]["rms_mm"])  # they never move
+
+
+def test_settings_the_problem_refuses_leave_nothing_written(toy_bundle, tmp_path, capsys):
+    # three steps for the default fit's two blocks: only the problem's shape shows it
+    out = tmp_path / "refused.json"
+    assert main(["fit", str(toy_bundle.path), "--set", "block_sigma=0.1;0.1;0.1", "-o", str(out)]) == 2
+    assert "gives 3 step(s) for 2 blocks" in capsys.readouterr().err
+    assert not out.exists() and not checkpoint_dir(out).exists()
