@@ -38,6 +38,13 @@ class ModelObjective:
         return np.stack([base + offset, base + 0.1 + offset], axis=1)
 
 
+def _set_up_on_four_coordinates(opt):
+    """``opt`` set up on the unit square of 4 coordinates and two objectives (where settings
+    that depend on the problem's shape are checked)."""
+    return opt.setup([(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=2,
+                     scalarization=WeightedSum([0.5, 0.5]))
+
+
 def test_ramps_are_read_widest_first_and_bad_ones_are_errors():
     assert parse_ramps("8,2") == (8.0, 2.0) and parse_ramps(" 4 ") == (4.0,)
     assert parse_ramps("none") == () == parse_ramps("")
@@ -235,8 +242,7 @@ def test_blocks_are_read_from_the_setting_and_bad_ones_are_errors():
     with pytest.raises(SettingsError, match="gives ramps per block"):
         get_optimizer("staged-cma", blocks="none", ramps="8;none").validated_settings()
     with pytest.raises(SettingsError, match="gives 3 lists of ramps for 2 blocks"):
-        get_optimizer("staged-cma", blocks="0-1:0", ramps="8;4;none").setup(
-            [(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
+        _set_up_on_four_coordinates(get_optimizer("staged-cma", blocks="0-1:0", ramps="8;4;none"))
     with pytest.raises(SettingsError, match="cannot be combined"):
         get_optimizer("staged-cma", blocks="respiration", parametrization="normal-angles").setup(
             [(0.0, 1.0)] * 15, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
@@ -430,11 +436,9 @@ def test_a_later_block_may_search_coordinates_again_from_the_best_with_its_own_s
             spread = np.ptp(batch[1:], axis=0).max()
     assert spread < 0.5 * np.ptp(seen["none"][second][1:], axis=0).max()
     with pytest.raises(SettingsError, match="block_sigma 'none;0.1;0.1' gives 3 step\\(s\\) for 2 blocks"):
-        get_optimizer("staged-cma", blocks="0-1:0", block_sigma="none;0.1;0.1").setup(
-            [(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
+        _set_up_on_four_coordinates(get_optimizer("staged-cma", blocks="0-1:0", block_sigma="none;0.1;0.1"))
     with pytest.raises(SettingsError, match="block_sigma: '2' in 'none;2' is not a step in \\(0, 1\\]"):
-        get_optimizer("staged-cma", blocks="0-1:0", block_sigma="none;2").setup(
-            [(0.0, 1.0)] * 4, rng=np.random.default_rng(0), n_objectives=2, scalarization=WeightedSum([0.5, 0.5]))
+        _set_up_on_four_coordinates(get_optimizer("staged-cma", blocks="0-1:0", block_sigma="none;2"))
     with pytest.raises(SettingsError, match="block_sigma: 'x' in 'none;x' is not a step"):
         get_optimizer("staged-cma", blocks="0-1:0", block_sigma="none;x").validated_settings()
     with pytest.raises(SettingsError, match="gives steps per block, but blocks is none"):
